@@ -1,0 +1,1 @@
+"""The Python client SDK and the `detect` command. Imports nothing of the other packages."""

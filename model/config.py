@@ -1,0 +1,181 @@
+"""The one configuration object of the detector, and its named presets.
+
+Every number of the model lives here (SPEC sections 2-5); nothing else in the project hard-codes
+a range, a voxel size, a width or an anchor. `Config` is a frozen dataclass, so a config can be
+shared, hashed and written into a bundle manifest (`to_dict` / `from_dict`) without surprises.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+# The 3DNet layers of thesis Table 4.1: ("conv", kernel, filters) or ("pool",). The last 1x1 conv
+# (B * (8 + K) filters, no BN, no activation) is the head and is added by the network itself.
+PAPER_3DNET: tuple[tuple, ...] = (
+    ("conv", 3, 64), ("conv", 3, 128), ("pool",),
+    ("conv", 3, 128), ("conv", 1, 64), ("conv", 3, 128), ("pool",),
+    ("conv", 3, 256), ("conv", 1, 128), ("conv", 3, 256), ("pool",),
+    ("conv", 3, 512), ("conv", 1, 256), ("conv", 3, 512), ("conv", 1, 256), ("conv", 3, 512),
+)
+
+
+@dataclass(frozen=True)
+class Anchor:
+    """An anchor shape in the LiDAR frame: l along the heading, w across, h up; z is the centre."""
+
+    cls: str
+    l: float
+    w: float
+    h: float
+    z: float
+
+
+DEFAULT_ANCHORS: tuple[Anchor, ...] = (
+    Anchor("Car", 4.0, 1.6, 1.6, -1.0),
+    Anchor("Pedestrian", 0.7, 0.5, 1.7, -0.6),  # the thesis' w=1.5 is a typo (SPEC section 3)
+    Anchor("Cyclist", 2.0, 0.7, 1.6, -0.6),
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every number of the detector. Lengths in metres, angles in radians, LiDAR frame."""
+
+    preset: str = "paper"
+    # Crop range [min, max) per axis, LiDAR frame (x forward, y left, z up).
+    x_range: tuple[float, float] = (0.0, 70.4)
+    y_range: tuple[float, float] = (-40.0, 40.0)
+    z_range: tuple[float, float] = (-3.0, 1.0)
+    voxel_size: tuple[float, float, float] = (0.1, 0.1, 0.2)  # (x, y, z)
+    max_points_per_voxel: int = 8  # T
+    max_voxels: int = 40000
+    point_features: int = 7  # x, y, z, r and the offsets from the voxel's centroid
+    # FLN: VFE(a, b) layers given by their output widths b, then FC(fln_out) + max-pool.
+    vfe_widths: tuple[int, ...] = (16, 16, 16)
+    fln_out: int = 16  # C
+    # 3DNet body; the network appends the B * (8 + K) head.
+    net_layers: tuple[tuple, ...] = PAPER_3DNET
+    classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
+    anchors: tuple[Anchor, ...] = DEFAULT_ANCHORS
+    anchor_yaws: tuple[float, ...] = (0.0, math.pi / 2)
+    # Loss (SPEC section 4).
+    lambda_coord: float = 5.0
+    lambda_noobj: float = 0.5
+    ignore_iou: float = 0.6
+    # Inference (SPEC section 5).
+    score_threshold: float = 0.5
+    eval_score_threshold: float = 0.05
+    nms_iou: float = 0.5
+    # The sensor the model expects (KITTI: HDL-64E mounted 1.73 m above the road).
+    sensor_height: float = 1.73
+    reflectance_range: tuple[float, float] = (0.0, 1.0)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("x_range", "y_range", "z_range"):
+            lo, hi = getattr(self, name)
+            if not hi > lo:
+                raise ValueError(f"{name} must be (min, max) with max > min, got {(lo, hi)}")
+        if any(v <= 0 for v in self.voxel_size):
+            raise ValueError(f"voxel_size must be positive, got {self.voxel_size}")
+        grid = self.grid_size
+        for axis, n, size in zip("xyz", grid, self.voxel_size):
+            rng = getattr(self, f"{axis}_range")
+            if abs(n * size - (rng[1] - rng[0])) > 1e-6:
+                raise ValueError(f"{axis}_range {rng} is not a whole number of {size} m voxels")
+        missing = {c for c in self.classes} - {a.cls for a in self.anchors}
+        if missing:
+            raise ValueError(f"no anchor for classes {sorted(missing)}")
+        if self.max_points_per_voxel < 1 or self.max_voxels < 1:
+            raise ValueError("max_points_per_voxel and max_voxels must be >= 1")
+
+    # ---- derived sizes -------------------------------------------------------------------
+    @property
+    def grid_size(self) -> tuple[int, int, int]:
+        """(W, H, D): voxels along x, y, z."""
+        return tuple(
+            int(round((r[1] - r[0]) / s))
+            for r, s in zip((self.x_range, self.y_range, self.z_range), self.voxel_size)
+        )
+
+    @property
+    def bev_channels(self) -> int:
+        """3DNet input channels: C * D."""
+        return self.fln_out * self.grid_size[2]
+
+    @property
+    def output_stride(self) -> int:
+        return 2 ** sum(1 for layer in self.net_layers if layer[0] == "pool")
+
+    @property
+    def output_grid(self) -> tuple[int, int]:
+        """(H_out, W_out) of the head: rows along y, columns along x."""
+        w, h, _ = self.grid_size
+        return h // self.output_stride, w // self.output_stride
+
+    @property
+    def num_anchors_per_cell(self) -> int:
+        """B = anchors per class x yaws per anchor."""
+        return len(self.classes) * len(self.anchor_yaws)
+
+    @property
+    def head_channels(self) -> int:
+        """B * (8 + K): per anchor t_x, t_y, t_z, t_w, t_l, t_h, t_yaw, c, p_1..p_K."""
+        return self.num_anchors_per_cell * (8 + len(self.classes))
+
+    def anchor_for(self, cls: str) -> Anchor:
+        for a in self.anchors:
+            if a.cls == cls:
+                return a
+        raise KeyError(f"no anchor for class {cls!r}; known: {[a.cls for a in self.anchors]}")
+
+    # ---- (de)serialisation ---------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["net_layers"] = [list(layer) for layer in self.net_layers]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Config":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown config keys: {sorted(unknown)}")
+        kw = dict(d)
+        for k in ("x_range", "y_range", "z_range", "voxel_size", "vfe_widths", "classes",
+                  "anchor_yaws", "reflectance_range"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
+        if "net_layers" in kw:
+            kw["net_layers"] = tuple(tuple(layer) for layer in kw["net_layers"])
+        if "anchors" in kw:
+            kw["anchors"] = tuple(a if isinstance(a, Anchor) else Anchor(**a) for a in kw["anchors"])
+        return cls(**kw)
+
+    def replace(self, **changes: Any) -> "Config":
+        return dataclasses.replace(self, **changes)
+
+
+def _halve(layers: tuple[tuple, ...]) -> tuple[tuple, ...]:
+    return tuple((l[0], l[1], l[2] // 2) if l[0] == "conv" else l for l in layers)
+
+
+PRESETS: dict[str, Config] = {
+    "paper": Config(),
+    "fast": Config(
+        preset="fast",
+        voxel_size=(0.2, 0.2, 0.4),
+        max_points_per_voxel=16,
+        max_voxels=20000,
+        net_layers=_halve(PAPER_3DNET),
+    ),
+}
+
+
+def get_config(preset: str, **overrides: Any) -> Config:
+    """The named preset, with any field overridden: `get_config("fast", max_voxels=12000)`."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[preset].replace(**overrides) if overrides else PRESETS[preset]

@@ -1,0 +1,1 @@
+"""The inference service (FastAPI + onnxruntime). Torch-free: it imports only the NumPy core of `model`."""

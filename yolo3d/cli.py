@@ -1,0 +1,98 @@
+"""The `yolo3d` command: one subcommand per job. Each imports what it needs only when it runs,
+so `yolo3d --help` and the torch-free subcommands work without torch installed."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from yolo3d import __version__
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from model.synthetic import generate_dataset
+
+    summary = generate_dataset(Path(args.out), frames=args.frames, seed=args.seed,
+                               workers=args.workers, val_fraction=args.val_fraction)
+    print(summary.describe())
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from model.pictures import render_frame
+
+    written = render_frame(Path(args.data), args.frame, Path(args.out),
+                           predictions=Path(args.pred) if args.pred else None,
+                           split=args.split, camera=not args.no_camera)
+    for path in written:
+        print(path)
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import json
+
+    from model.evaluation import evaluate, format_table, plot_pr_curves
+
+    result = evaluate(Path(args.gt), Path(args.pred),
+                      split_file=Path(args.split) if args.split else None,
+                      classes=tuple(args.classes))
+    print(format_table(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result.to_json(), indent=2))
+        print(f"wrote {args.json}")
+    if args.plots:
+        for path in plot_pr_curves(result, Path(args.plots)):
+            print(f"wrote {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="yolo3d", description="3D YOLO: LiDAR 3D object detection (synthetic data, training, KITTI evaluation, serving).")
+    parser.add_argument("--version", action="version", version=f"yolo3d {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("synth", help="generate a synthetic LiDAR data set in the KITTI layout")
+    p.add_argument("--out", required=True, help="output folder (KITTI layout)")
+    p.add_argument("--frames", type=int, required=True, help="number of frames")
+    p.add_argument("--seed", type=int, default=0, help="seed: the same seed gives the same data")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: the number of CPU cores)")
+    p.add_argument("--val-fraction", type=float, default=0.5,
+                   help="share of frames listed in ImageSets/val.txt (default 0.5, as KITTI's split)")
+    p.set_defaults(func=_synth)
+
+    p = sub.add_parser("show", help="render a frame as a bird's-eye-view PNG (and the camera view)")
+    p.add_argument("--data", required=True, help="KITTI-layout root (holding training/)")
+    p.add_argument("--frame", required=True, help="frame id, e.g. 000001")
+    p.add_argument("--out", required=True, help="output PNG for the bird's-eye view")
+    p.add_argument("--pred", default=None,
+                   help="folder of KITTI result files: draw its boxes in red")
+    p.add_argument("--split", default="training", help="training or testing (default training)")
+    p.add_argument("--no-camera", action="store_true", help="skip the camera picture")
+    p.set_defaults(func=_show)
+
+    p = sub.add_parser("eval", help="KITTI object evaluation (bbox, BEV, 3D, AOS; R11 and R40)")
+    p.add_argument("--gt", required=True, help="ground-truth label folder, or a KITTI root")
+    p.add_argument("--pred", required=True, help="folder of KITTI result files")
+    p.add_argument("--split", default=None, help="ImageSets file listing the frames to evaluate")
+    p.add_argument("--classes", nargs="+", default=["Car", "Pedestrian", "Cyclist"])
+    p.add_argument("--json", default=None, help="write the nested AP dictionary as JSON here")
+    p.add_argument("--plots", default=None, help="write precision-recall PNGs into this folder")
+    p.set_defaults(func=_eval)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (FileNotFoundError, ValueError) as e:
+        # A user's mistake (a missing file, a malformed label) gets one clear line, no traceback.
+        print(f"yolo3d {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
