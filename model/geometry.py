@@ -81,11 +81,11 @@ def camera_box_corners(location: np.ndarray, dimensions: np.ndarray,
     h, w, l = np.asarray(dimensions, dtype=np.float64).reshape(-1, 3).T
     ry = np.asarray(rotation_y, dtype=np.float64).reshape(-1)
     u = _UNIT_CORNERS
-    # Object frame in camera axes: forward along x (at ry = 0), left is -z, up is -y.
-    fx = u[None, :, 0] * l[:, None]
+    # Object frame in camera axes at ry = 0: forward is +x, up is -y, so left (up x forward) is +z.
+    forward = u[None, :, 0] * l[:, None]
     left = u[None, :, 1] * w[:, None]
     up = (u[None, :, 2] + 0.5) * h[:, None]
-    lx, ly, lz = fx, -up, -left
+    lx, ly, lz = forward, -up, left
     c, s = np.cos(ry)[:, None], np.sin(ry)[:, None]
     # Rotation about the camera's y axis: x' = c x + s z, z' = -s x + c z.
     x = c * lx + s * lz

@@ -1,0 +1,69 @@
+"""The NumPy core, the server and the client must import with torch (and onnx) unavailable."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+from tests.conftest import REPO
+
+# Modules that are torch's side of the project (networks, training, export) and may import it.
+# Everything else under these packages is checked.
+TORCH_SIDE = ("model.networks", "model.targets", "model.loss", "model.dataset", "model.train",
+              "export")
+
+BLOCKER = textwrap.dedent(
+    """
+    import importlib.abc, sys
+
+    class Block(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in ("torch", "onnx", "torchvision"):
+                raise ImportError(f"{name} is blocked in this test: it must not be imported")
+            return None
+
+    sys.meta_path.insert(0, Block())
+    """
+)
+
+
+def _run(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", BLOCKER + textwrap.dedent(code)], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_blocker_really_blocks():
+    r = _run("import torch")
+    assert r.returncode != 0 and "blocked in this test" in r.stderr
+
+
+def test_core_server_client_import_without_torch():
+    r = _run(
+        f"""
+        import importlib, pkgutil
+        torch_side = {TORCH_SIDE!r}
+        checked = []
+        for pkg_name in ("model", "server", "client", "yolo3d"):
+            pkg = importlib.import_module(pkg_name)
+            checked.append(pkg_name)
+            for info in pkgutil.walk_packages(pkg.__path__, pkg_name + "."):
+                if info.name.startswith(torch_side):
+                    continue
+                importlib.import_module(info.name)
+                checked.append(info.name)
+        assert "torch" not in sys.modules and "onnx" not in sys.modules
+        print(" ".join(checked))
+        """
+    )
+    assert r.returncode == 0, r.stderr
+    checked = r.stdout.split()
+    for must in ("model.config", "model.kitti", "model.geometry", "model.pictures", "server",
+                 "client", "yolo3d.cli"):
+        assert must in checked
+
+
+def test_cli_help_without_torch():
+    r = _run("from yolo3d.cli import main\nimport sys\ntry:\n    main(['--help'])\nexcept SystemExit as e:\n    sys.exit(e.code)\n")
+    assert r.returncode == 0, r.stderr
+    for command in ("synth", "show", "eval"):
+        assert command in r.stdout
