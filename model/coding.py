@@ -1,0 +1,87 @@
+"""Anchors and box coding (SPEC section 3), NumPy only: training and serving share it.
+
+One anchor set sits at the centre of every output cell: for each class (config order) the two
+yaws (config.anchor_yaws), so B = K * len(anchor_yaws) anchors per cell. The head's channels
+are B blocks of (t_x, t_y, t_z, t_w, t_l, t_h, t_yaw, c, p_1..p_K).
+
+Coding, with d_a = sqrt(l_a^2 + w_a^2):
+    x = t_x d_a + x_a      y = t_y d_a + y_a      z = t_z h_a + z_a
+    w = w_a e^{t_w}        l = l_a e^{t_l}        h = h_a e^{t_h}      yaw = t_yaw + yaw_a
+The yaw offset is regressed directly (not its sine), wrapped to [-pi/2, pi/2): a box and the
+same box turned by pi are one box for every overlap the detector is judged by, and the
+wrap keeps the regression target small and continuous. The heading's direction is therefore
+only known modulo pi.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from model.config import Config
+from model.geometry import wrap_angle
+
+BOX_CODE = 7  # t_x, t_y, t_z, t_w, t_l, t_h, t_yaw
+
+
+def anchor_cell_size(config: Config) -> tuple[float, float]:
+    """(cell x, cell y) in metres of one output cell."""
+    s = config.output_stride
+    return config.voxel_size[0] * s, config.voxel_size[1] * s
+
+
+def make_anchors(config: Config) -> np.ndarray:
+    """Anchors (H_out, W_out, B, 7) as LiDAR boxes x, y, z, l, w, h, yaw. Row i is along y
+    (from y_min), column j along x (from x_min); anchor b = class b // n_yaws, yaw b % n_yaws."""
+    h_out, w_out = config.output_grid
+    cx, cy = anchor_cell_size(config)
+    xs = config.x_range[0] + (np.arange(w_out) + 0.5) * cx
+    ys = config.y_range[0] + (np.arange(h_out) + 0.5) * cy
+    shapes = np.array([[a.l, a.w, a.h, a.z] for a in map(config.anchor_for, config.classes)])
+    yaws = np.asarray(config.anchor_yaws, dtype=np.float64)
+    b = len(shapes) * len(yaws)
+    anchors = np.zeros((h_out, w_out, b, 7))
+    anchors[..., 0] = xs[None, :, None]
+    anchors[..., 1] = ys[:, None, None]
+    per_anchor = np.repeat(shapes, len(yaws), axis=0)  # (B, 4): l, w, h, z
+    anchors[..., 2] = per_anchor[:, 3]
+    anchors[..., 3] = per_anchor[:, 0]
+    anchors[..., 4] = per_anchor[:, 1]
+    anchors[..., 5] = per_anchor[:, 2]
+    anchors[..., 6] = np.tile(yaws, len(shapes))
+    return anchors
+
+
+def anchor_classes(config: Config) -> np.ndarray:
+    """(B,) int: the class index of each anchor in a cell."""
+    return np.repeat(np.arange(len(config.classes)), len(config.anchor_yaws))
+
+
+def encode(boxes: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """boxes (..., 7), anchors (..., 7) LiDAR boxes -> targets (..., 7) t_x .. t_yaw."""
+    boxes = np.asarray(boxes, dtype=np.float64)
+    anchors = np.asarray(anchors, dtype=np.float64)
+    d_a = np.hypot(anchors[..., 3], anchors[..., 4])
+    t = np.empty(np.broadcast_shapes(boxes.shape, anchors.shape))
+    t[..., 0] = (boxes[..., 0] - anchors[..., 0]) / d_a
+    t[..., 1] = (boxes[..., 1] - anchors[..., 1]) / d_a
+    t[..., 2] = (boxes[..., 2] - anchors[..., 2]) / anchors[..., 5]
+    t[..., 3] = np.log(boxes[..., 4] / anchors[..., 4])  # t_w
+    t[..., 4] = np.log(boxes[..., 3] / anchors[..., 3])  # t_l
+    t[..., 5] = np.log(boxes[..., 5] / anchors[..., 5])  # t_h
+    t[..., 6] = wrap_angle(boxes[..., 6] - anchors[..., 6], np.pi, -np.pi / 2)
+    return t
+
+
+def decode(t: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """targets (..., 7), anchors (..., 7) -> LiDAR boxes (..., 7); yaw wrapped to [-pi, pi)."""
+    t = np.asarray(t, dtype=np.float64)
+    anchors = np.asarray(anchors, dtype=np.float64)
+    d_a = np.hypot(anchors[..., 3], anchors[..., 4])
+    boxes = np.empty(np.broadcast_shapes(t.shape, anchors.shape))
+    boxes[..., 0] = t[..., 0] * d_a + anchors[..., 0]
+    boxes[..., 1] = t[..., 1] * d_a + anchors[..., 1]
+    boxes[..., 2] = t[..., 2] * anchors[..., 5] + anchors[..., 2]
+    boxes[..., 3] = anchors[..., 3] * np.exp(t[..., 4])
+    boxes[..., 4] = anchors[..., 4] * np.exp(t[..., 3])
+    boxes[..., 5] = anchors[..., 5] * np.exp(t[..., 5])
+    boxes[..., 6] = wrap_angle(t[..., 6] + anchors[..., 6])
+    return boxes

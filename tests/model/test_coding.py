@@ -1,0 +1,61 @@
+"""Anchors and box coding (SPEC section 3)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model import coding
+from model.config import get_config
+from model.geometry import wrap_angle
+
+
+@pytest.mark.parametrize("preset,grid", [("paper", (100, 88)), ("fast", (50, 44))])
+def test_anchor_grid(preset, grid):
+    cfg = get_config(preset)
+    a = coding.make_anchors(cfg)
+    assert a.shape == (*grid, 6, 7)
+    cell = 0.8 if preset == "paper" else 1.6
+    assert a[0, 0, 0, 0] == pytest.approx(cell / 2) and a[0, 0, 0, 1] == pytest.approx(-40 + cell / 2)
+    assert a[0, 1, 0, 0] == pytest.approx(1.5 * cell) and a[1, 0, 0, 1] == pytest.approx(-40 + 1.5 * cell)
+    assert a[-1, -1, 0, 0] == pytest.approx(70.4 - cell / 2)
+    # Per cell: Car 0 / 90 deg, Pedestrian 0 / 90, Cyclist 0 / 90, with SPEC's shapes.
+    assert np.allclose(a[3, 5, :, 3:], [[4.0, 1.6, 1.6, 0], [4.0, 1.6, 1.6, np.pi / 2],
+                                        [0.7, 0.5, 1.7, 0], [0.7, 0.5, 1.7, np.pi / 2],
+                                        [2.0, 0.7, 1.6, 0], [2.0, 0.7, 1.6, np.pi / 2]])
+    assert np.allclose(a[3, 5, :, 2], [-1.0, -1.0, -0.6, -0.6, -0.6, -0.6])
+    assert coding.anchor_classes(cfg).tolist() == [0, 0, 1, 1, 2, 2]
+    assert cfg.head_channels == 6 * (8 + 3)
+
+
+def test_encode_by_hand():
+    anchor = np.array([10.0, 2.0, -1.0, 4.0, 1.6, 1.6, 0.0])
+    box = np.array([10.0 + np.hypot(4.0, 1.6), 2.0, -1.0 + 0.8, 4.0 * np.e, 1.6, 3.2, 0.3])
+    t = coding.encode(box, anchor)
+    assert np.allclose(t, [1.0, 0.0, 0.5, 0.0, 1.0, np.log(2.0), 0.3])
+
+
+def test_round_trip_exact():
+    rng = np.random.default_rng(0)
+    cfg = get_config("fast")
+    anchors = coding.make_anchors(cfg).reshape(-1, 7)
+    idx = rng.integers(0, len(anchors), 500)
+    a = anchors[idx]
+    boxes = a.copy()
+    boxes[:, :3] += rng.normal(0, 1.0, (500, 3))
+    boxes[:, 3:6] *= rng.uniform(0.5, 2.0, (500, 3))
+    boxes[:, 6] = rng.uniform(-np.pi, np.pi, 500)
+    back = coding.decode(coding.encode(boxes, a), a)
+    assert np.allclose(back[:, :6], boxes[:, :6], rtol=1e-12, atol=1e-12)
+    # The yaw is coded modulo pi (a box turned by pi is the same box).
+    assert np.allclose(wrap_angle(back[:, 6] - boxes[:, 6], np.pi, -np.pi / 2), 0, atol=1e-12)
+    t = coding.encode(boxes, a)
+    assert (t[:, 6] >= -np.pi / 2).all() and (t[:, 6] < np.pi / 2).all()
+
+
+def test_yaw_wrapping():
+    a = np.array([0.0, 0.0, 0.0, 4.0, 1.6, 1.6, np.pi / 2])
+    for yaw, expect in [(np.pi / 2 + 0.1, 0.1), (-np.pi / 2 + 0.1, 0.1), (np.pi / 2 - 0.2, -0.2),
+                        (0.0, -np.pi / 2), (np.pi, -np.pi / 2)]:
+        b = a.copy()
+        b[6] = yaw
+        assert coding.encode(b, a)[6] == pytest.approx(expect)
