@@ -48,6 +48,14 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _model_info(args: argparse.Namespace) -> int:
+    from model.config import get_config
+    from model.model_info import format_model_info
+
+    print(format_model_info(get_config(args.preset)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="yolo3d", description="3D YOLO: LiDAR 3D object detection (synthetic data, training, KITTI evaluation, serving).")
     parser.add_argument("--version", action="version", version=f"yolo3d {__version__}")
@@ -81,6 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the nested AP dictionary as JSON here")
     p.add_argument("--plots", default=None, help="write precision-recall PNGs into this folder")
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser("model-info", help="parameters and multiply-accumulates per layer")
+    p.add_argument("--preset", default="fast", help="paper or fast (default fast)")
+    p.set_defaults(func=_model_info)
     return parser
 
 

@@ -1,0 +1,137 @@
+"""The two networks of 3D YOLO (SPEC section 2), in PyTorch: the Feature Learning Network (a VFE
+stack) and 3DNet (a YOLOv2-style CNN over the bird's-eye view), plus the scatter between them.
+
+    voxels (N, T, 7), num_points (N,)  --FLN-->  features (N, C)
+    features (N, C), coords (N, 4) b,z,y,x  --scatter-->  grid (B, C*D, H, W)
+    grid  --3DNet-->  head (B, B_a*(8+K), H/s, W/s)
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from model.config import Config
+
+NEG = -1e4  # stands in for -inf in the masked max (keeps fp16 and ONNX exports finite)
+
+
+def point_mask(num_points: torch.Tensor, t: int) -> torch.Tensor:
+    """num_points (N,) -> (N, T) bool: slot j of voxel i holds a real point."""
+    return torch.arange(t, device=num_points.device)[None, :] < num_points[:, None]
+
+
+class MaskedLinearBN(nn.Module):
+    """Per-point Linear(a, b) + BatchNorm + ReLU whose batch statistics see real points only,
+    so padded slots change nothing, in training as in eval."""
+
+    def __init__(self, a: int, b: int):
+        super().__init__()
+        self.linear = nn.Linear(a, b, bias=False)
+        self.bn = nn.BatchNorm1d(b, eps=1e-3, momentum=0.01)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """x (N, T, a), mask (N, T) -> (N, T, b), zero in padded slots."""
+        y = self.linear(x)
+        if self.training:
+            out = torch.zeros_like(y)
+            out[mask] = torch.relu(self.bn(y[mask]))
+            return out
+        return torch.relu(self.bn(y.reshape(-1, y.shape[-1])).reshape(y.shape)) * mask[..., None]
+
+
+def masked_max(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """x (N, T, c), mask (N, T) -> (N, c): the max over each voxel's real points."""
+    return x.masked_fill(~mask[..., None], NEG).amax(dim=1)
+
+
+class VFE(nn.Module):
+    """VFE(a, b): per-point FC a -> b/2, max over the voxel, concatenated back -> b."""
+
+    def __init__(self, a: int, b: int):
+        super().__init__()
+        if b % 2:
+            raise ValueError(f"VFE output width must be even, got {b}")
+        self.fc = MaskedLinearBN(a, b // 2)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """x (N, T, a), mask (N, T) -> (N, T, b), zero in padded slots."""
+        pointwise = self.fc(x, mask)
+        pooled = masked_max(pointwise, mask)
+        out = torch.cat([pointwise, pooled[:, None, :].expand_as(pointwise)], dim=-1)
+        return out * mask[..., None]
+
+
+class FeatureLearningNetwork(nn.Module):
+    """VFE-1..n, then FC(C) + BN + ReLU and a max over points: one C-vector per voxel."""
+
+    def __init__(self, config: Config):
+        super().__init__()
+        widths = (config.point_features, *config.vfe_widths)
+        self.vfes = nn.ModuleList(VFE(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.fc = MaskedLinearBN(widths[-1], config.fln_out)
+        self.t = config.max_points_per_voxel
+
+    def forward(self, voxels: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
+        """voxels (N, T, 7) float32, num_points (N,) int -> features (N, C) float32."""
+        mask = point_mask(num_points, voxels.shape[1])
+        x = voxels
+        for vfe in self.vfes:
+            x = vfe(x, mask)
+        return masked_max(self.fc(x, mask), mask)
+
+
+def scatter_to_bev(features: torch.Tensor, coords: torch.Tensor, batch_size: int,
+                   config: Config) -> torch.Tensor:
+    """features (N, C), coords (N, 4) int (batch, z, y, x) -> grid (B, C*D, H, W).
+
+    Channel c*D + z holds feature c of the voxel at height z: the 3D feature volume is folded
+    into BEV channels."""
+    w, h, d = config.grid_size
+    c = features.shape[1]
+    coords = coords.long()
+    flat = torch.zeros(batch_size, h * w, c * d, dtype=features.dtype, device=features.device)
+    # Each voxel writes its C values at channels c*D + z of its (y, x) cell.
+    cell = coords[:, 2] * w + coords[:, 3]
+    chan = torch.arange(c, device=features.device)[None, :] * d + coords[:, 1:2]  # (N, C)
+    flat[coords[:, 0:1].expand(-1, c), cell[:, None].expand(-1, c), chan] = features
+    return flat.permute(0, 2, 1).reshape(batch_size, c * d, h, w)
+
+
+class ThreeDNet(nn.Module):
+    """YOLOv2-style CNN: thesis Table 4.1 layers from config.net_layers, then a 1x1 head."""
+
+    def __init__(self, config: Config):
+        super().__init__()
+        layers: list[nn.Module] = []
+        cin = config.bev_channels
+        for spec in config.net_layers:
+            if spec[0] == "pool":
+                layers.append(nn.MaxPool2d(2, 2))
+                continue
+            _, k, cout = spec
+            layers += [nn.Conv2d(cin, cout, k, padding=k // 2, bias=False),
+                       nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01),
+                       nn.LeakyReLU(0.1, inplace=True)]
+            cin = cout
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Conv2d(cin, config.head_channels, 1)
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        """grid (B, C*D, H, W) -> head (B, B_a*(8+K), H/s, W/s)."""
+        return self.head(self.body(grid))
+
+
+class Yolo3D(nn.Module):
+    """The whole detector from voxels to the raw head output."""
+
+    def __init__(self, config: Config):
+        super().__init__()
+        self.config = config
+        self.fln = FeatureLearningNetwork(config)
+        self.net = ThreeDNet(config)
+
+    def forward(self, voxels: torch.Tensor, num_points: torch.Tensor, coords: torch.Tensor,
+                batch_size: int) -> torch.Tensor:
+        """voxels (N, T, 7), num_points (N,), coords (N, 4) b,z,y,x -> head (B, ., H/s, W/s)."""
+        features = self.fln(voxels, num_points)
+        return self.net(scatter_to_bev(features, coords, batch_size, self.config))

@@ -1,0 +1,91 @@
+"""FLN and 3DNet (SPEC section 2): masking, order invariance, scatter, shapes, layer counts."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model.config import get_config
+from model.model_info import layer_table
+from model.networks import FeatureLearningNetwork, ThreeDNet, Yolo3D, scatter_to_bev
+
+
+def _voxels(n=50, t=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    num = torch.randint(1, t + 1, (n,), generator=g)
+    vox = torch.randn(n, t, 7, generator=g)
+    mask = torch.arange(t)[None] < num[:, None]
+    return vox * mask[..., None], num, mask
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_fln_invariant_to_point_order_and_padding(train):
+    cfg = get_config("paper")
+    torch.manual_seed(0)
+    fln = FeatureLearningNetwork(cfg).train(train)
+    vox, num, mask = _voxels(t=cfg.max_points_per_voxel)
+    with torch.no_grad():
+        ref = fln(vox, num)
+        # Shuffle the real points inside every voxel (padding stays at the end).
+        perm = vox.clone()
+        for i in range(len(vox)):
+            k = int(num[i])
+            perm[i, :k] = vox[i, torch.randperm(k)]
+        shuffled = fln(perm, num)
+        # Garbage in the padded slots must change nothing, BN statistics included.
+        garbage = torch.where(mask[..., None], vox, torch.randn_like(vox) * 100)
+        padded = fln(garbage, num)
+    assert ref.shape == (50, cfg.fln_out)
+    assert torch.allclose(shuffled, ref, atol=1e-5)
+    assert torch.allclose(padded, ref, atol=1e-5)
+
+
+def test_fln_gradients_flow_only_from_real_points():
+    cfg = get_config("fast")
+    fln = FeatureLearningNetwork(cfg).train()
+    vox, num, mask = _voxels(t=cfg.max_points_per_voxel, seed=1)
+    vox.requires_grad_(True)
+    fln(vox, num).sum().backward()
+    assert (vox.grad[~mask] == 0).all() and (vox.grad[mask] != 0).any()
+
+
+def test_scatter_places_each_feature():
+    cfg = get_config("fast")
+    w, h, d = cfg.grid_size
+    feats = torch.arange(2 * 16, dtype=torch.float32).reshape(2, 16) + 1
+    coords = torch.tensor([[0, 3, 100, 7], [1, 9, 399, 351]])  # b, z, y, x
+    grid = scatter_to_bev(feats, coords, 2, cfg)
+    assert grid.shape == (2, 16 * d, h, w)
+    assert grid[0, 5 * d + 3, 100, 7] == feats[0, 5]
+    assert grid[1, 15 * d + 9, 399, 351] == feats[1, 15]
+    assert int((grid != 0).sum()) == 32
+
+
+@pytest.mark.parametrize("preset", ["paper", "fast"])
+def test_shapes_of_every_stage(preset):
+    cfg = get_config(preset)
+    w, h, d = cfg.grid_size
+    out_h, out_w = cfg.output_grid
+    # A full 3DNet pass of `paper` is too slow for the suite: the meta device infers the shapes.
+    with torch.device("meta"):
+        net = ThreeDNet(cfg)
+        out = net(torch.empty(1, cfg.bev_channels, h, w))
+    assert out.shape == (1, cfg.head_channels, out_h, out_w)
+    # A real pass of the whole model on a small cloud and a cropped grid: convs are local, so a
+    # crop only changes the spatial size.
+    small = cfg.replace(x_range=(0.0, 64 * cfg.voxel_size[0]), y_range=(0.0, 64 * cfg.voxel_size[1]))
+    model = Yolo3D(small).eval()
+    vox, num, _ = _voxels(n=30, t=cfg.max_points_per_voxel)
+    coords = torch.stack([torch.zeros(30, dtype=torch.long), torch.randint(0, d, (30,)),
+                          torch.randint(0, 64, (30,)), torch.randint(0, 64, (30,))], dim=1)
+    with torch.no_grad():
+        head = model(vox, num, coords, batch_size=1)
+    assert head.shape == (1, cfg.head_channels, 64 // cfg.output_stride, 64 // cfg.output_stride)
+    assert torch.isfinite(head).all()
+
+
+@pytest.mark.parametrize("preset", ["paper", "fast"])
+def test_parameter_counts_match_model_info(preset):
+    cfg = get_config(preset)
+    with torch.device("meta"):
+        model = Yolo3D(cfg)
+    assert sum(p.numel() for p in model.parameters()) == sum(r.params for r in layer_table(cfg))
