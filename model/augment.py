@@ -1,0 +1,98 @@
+"""Training-time augmentation (SPEC section 4, VoxelNet's), NumPy only.
+
+Each transform takes points (N, >=4) and LiDAR boxes (M, 7) and returns new arrays, moving
+points and boxes together so that every box keeps exactly the points it had:
+- flip about the x axis (y -> -y), with probability 1/2;
+- a global rotation about z, uniform in [-pi/4, pi/4];
+- a global scaling, uniform in [0.95, 1.05];
+- a small per-object jitter: each box with its points shifted and turned a little, skipped where
+  the moved box would take in points of the background or of another object.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.geometry import points_in_boxes, wrap_angle
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    flip_probability: float = 0.5
+    rotation: float = np.pi / 4  # global rotation uniform in [-rotation, rotation]
+    scale: tuple[float, float] = (0.95, 1.05)
+    object_shift: float = 0.25  # m, std of the per-object xy shift
+    object_rotation: float = np.pi / 20  # per-object rotation uniform in [-r, r]
+
+
+def flip_y(points: np.ndarray, boxes: np.ndarray):
+    """Mirror about the x axis: points (N, >=3), boxes (M, 7) -> the mirrored copies."""
+    points, boxes = points.copy(), boxes.copy()
+    points[:, 1] = -points[:, 1]
+    boxes[:, 1] = -boxes[:, 1]
+    boxes[:, 6] = wrap_angle(-boxes[:, 6])
+    return points, boxes
+
+
+def rotate_z(points: np.ndarray, boxes: np.ndarray, angle: float):
+    """Rotate about the sensor's z axis by `angle` (counter-clockwise)."""
+    c, s = np.cos(angle), np.sin(angle)
+    points, boxes = points.copy(), boxes.copy()
+    x, y = points[:, 0].copy(), points[:, 1].copy()
+    points[:, 0], points[:, 1] = c * x - s * y, s * x + c * y
+    bx, by = boxes[:, 0].copy(), boxes[:, 1].copy()
+    boxes[:, 0], boxes[:, 1] = c * bx - s * by, s * bx + c * by
+    boxes[:, 6] = wrap_angle(boxes[:, 6] + angle)
+    return points, boxes
+
+
+def scale(points: np.ndarray, boxes: np.ndarray, factor: float):
+    """Scale every coordinate and size about the sensor by `factor`."""
+    points, boxes = points.copy(), boxes.copy()
+    points[:, :3] *= factor
+    boxes[:, :6] *= factor
+    return points, boxes
+
+
+def jitter_objects(points: np.ndarray, boxes: np.ndarray, rng: np.random.Generator,
+                   shift: float, rotation: float):
+    """Move each box with its points by a small random shift and turn about its own centre.
+
+    A move is kept only if the moved box takes in no point it did not carry, so no box gains
+    or loses points. Boxes are processed one at a time (there are tens, not thousands)."""
+    points, boxes = points.copy(), boxes.copy()
+    if len(boxes) == 0:
+        return points, boxes
+    inside = points_in_boxes(points, boxes)  # (N, M)
+    for m in range(len(boxes)):
+        own = inside[:, m]
+        d = rng.normal(0.0, shift, 2)
+        a = rng.uniform(-rotation, rotation)
+        moved_box = boxes[m].copy()
+        moved_box[:2] += d
+        moved_box[6] = wrap_angle(moved_box[6] + a)
+        c, s = np.cos(a), np.sin(a)
+        rel = points[own, :2] - boxes[m, :2]
+        moved = points[own].copy()
+        moved[:, 0] = c * rel[:, 0] - s * rel[:, 1] + moved_box[0]
+        moved[:, 1] = s * rel[:, 0] + c * rel[:, 1] + moved_box[1]
+        rest = np.delete(boxes, m, axis=0)
+        if (points_in_boxes(points[~own], moved_box[None]).any()
+                or points_in_boxes(moved, rest).any()
+                or not points_in_boxes(moved, moved_box[None]).all()):
+            continue  # the move would hand points from one box to another: skip it
+        points[own] = moved
+        boxes[m] = moved_box
+    return points, boxes
+
+
+def augment(points: np.ndarray, boxes: np.ndarray, rng: np.random.Generator,
+            config: AugmentConfig = AugmentConfig()):
+    """All transforms in turn: points (N, >=4), boxes (M, 7) -> augmented copies."""
+    points, boxes = jitter_objects(points, boxes, rng, config.object_shift, config.object_rotation)
+    if rng.random() < config.flip_probability:
+        points, boxes = flip_y(points, boxes)
+    points, boxes = rotate_z(points, boxes, rng.uniform(-config.rotation, config.rotation))
+    points, boxes = scale(points, boxes, rng.uniform(*config.scale))
+    return points, boxes
