@@ -85,3 +85,17 @@ def decode(t: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     boxes[..., 5] = anchors[..., 5] * np.exp(t[..., 5])
     boxes[..., 6] = wrap_angle(t[..., 6] + anchors[..., 6])
     return boxes
+
+
+def decode_head(head: np.ndarray, anchors: np.ndarray, config: Config):
+    """One frame's head (A*(8+K), H, W) as NumPy -> (boxes (H, W, A, 7), objectness (H, W, A),
+    class probabilities (H, W, A, K)). The same decoding serves validation and the server."""
+    a = config.num_anchors_per_cell
+    k = len(config.classes)
+    _, h, w = head.shape
+    x = np.asarray(head, dtype=np.float64).reshape(a, 8 + k, h, w).transpose(2, 3, 0, 1)
+    boxes = decode(x[..., :BOX_CODE], anchors)
+    objectness = 1.0 / (1.0 + np.exp(-x[..., BOX_CODE]))
+    logits = x[..., BOX_CODE + 1:]
+    e = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    return boxes, objectness, e / e.sum(axis=-1, keepdims=True)
