@@ -10,20 +10,10 @@ points and boxes together so that every box keeps exactly the points it had:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from model.config import TrainConfig
 from model.geometry import points_in_boxes, wrap_angle
-
-
-@dataclass(frozen=True)
-class AugmentConfig:
-    flip_probability: float = 0.5
-    rotation: float = np.pi / 4  # global rotation uniform in [-rotation, rotation]
-    scale: tuple[float, float] = (0.95, 1.05)
-    object_shift: float = 0.25  # m, std of the per-object xy shift
-    object_rotation: float = np.pi / 20  # per-object rotation uniform in [-r, r]
 
 
 def flip_y(points: np.ndarray, boxes: np.ndarray):
@@ -88,8 +78,9 @@ def jitter_objects(points: np.ndarray, boxes: np.ndarray, rng: np.random.Generat
 
 
 def augment(points: np.ndarray, boxes: np.ndarray, rng: np.random.Generator,
-            config: AugmentConfig = AugmentConfig()):
-    """All transforms in turn: points (N, >=4), boxes (M, 7) -> augmented copies."""
+            config: TrainConfig = TrainConfig()):
+    """All transforms in turn, with the numbers of `config`: points (N, >=4), boxes (M, 7) ->
+    augmented copies."""
     points, boxes = jitter_objects(points, boxes, rng, config.object_shift, config.object_rotation)
     if rng.random() < config.flip_probability:
         points, boxes = flip_y(points, boxes)

@@ -40,6 +40,27 @@ DEFAULT_ANCHORS: tuple[Anchor, ...] = (
 
 
 @dataclass(frozen=True)
+class TrainConfig:
+    """How the detector is trained (SPEC section 4): optimiser, schedule, augmentation."""
+
+    epochs: int = 20
+    batch_size: int = 4
+    lr: float = 2e-3  # AdamW peak learning rate of a one-cycle schedule
+    weight_decay: float = 1e-2
+    warmup_fraction: float = 0.1
+    grad_clip: float = 10.0  # max global gradient norm
+    workers: int = 2  # DataLoader worker processes
+    val_every: int = 1  # epochs between validations
+    crop_to_fov: bool = True  # KITTI labels only the camera's view: train on what is labelled
+    # Augmentation (VoxelNet's).
+    flip_probability: float = 0.5
+    rotation: float = math.pi / 4  # global rotation uniform in [-rotation, rotation]
+    scale: tuple[float, float] = (0.95, 1.05)
+    object_shift: float = 0.25  # m, std of the per-object xy jitter
+    object_rotation: float = math.pi / 20  # per-object rotation uniform in [-r, r]
+
+
+@dataclass(frozen=True)
 class Config:
     """Every number of the detector. Lengths in metres, angles in radians, LiDAR frame."""
 
@@ -72,6 +93,7 @@ class Config:
     sensor_height: float = 1.73
     reflectance_range: tuple[float, float] = (0.0, 1.0)
     seed: int = 0
+    train: TrainConfig = TrainConfig()
 
     def __post_init__(self) -> None:
         for name in ("x_range", "y_range", "z_range"):
@@ -150,6 +172,10 @@ class Config:
                 kw[k] = tuple(kw[k])
         if "net_layers" in kw:
             kw["net_layers"] = tuple(tuple(layer) for layer in kw["net_layers"])
+        if "train" in kw and not isinstance(kw["train"], TrainConfig):
+            t = dict(kw["train"])
+            t["scale"] = tuple(t.get("scale", TrainConfig.scale))
+            kw["train"] = TrainConfig(**t)
         if "anchors" in kw:
             kw["anchors"] = tuple(a if isinstance(a, Anchor) else Anchor(**a) for a in kw["anchors"])
         return cls(**kw)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.kitti import Calib
+from model.kitti import Calib, Labels
 
 # Unit corners in the object's own frame (x along l, y along w, z up): see the module docstring.
 _UNIT_CORNERS = np.array(
@@ -168,3 +168,27 @@ def in_camera_fov(points: np.ndarray, calib: Calib, image_size: tuple[int, int])
     with np.errstate(invalid="ignore"):
         return ((depth > NEAR_PLANE) & (uv[:, 0] >= 0) & (uv[:, 0] < width)
                 & (uv[:, 1] >= 0) & (uv[:, 1] < height))
+
+
+def lidar_boxes_to_labels(boxes: np.ndarray, names, scores: np.ndarray | None, calib: Calib,
+                          image_size: tuple[int, int]) -> Labels:
+    """Detections as LiDAR boxes (N, 7) with class names (N,) and scores (N,) -> KITTI result
+    `Labels` in the camera frame: 2D box and truncation from the projection, alpha from
+    rotation_y and position, occlusion 0 (unknown to a detector). Boxes that project nowhere
+    into the image keep an empty 2D box (0, 0, 0, 0)."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    location, dimensions, rotation_y = lidar_to_camera_boxes(boxes, calib)
+    corners = camera_box_corners(location, dimensions, rotation_y)
+    bbox, truncation, _ = project_boxes_to_image(corners, calib, image_size)
+    n = len(boxes)
+    return Labels(
+        type=np.asarray(names, dtype=object).reshape(n),
+        truncated=truncation,
+        occluded=np.zeros(n, dtype=np.int64),
+        alpha=alpha_from_rotation_y(rotation_y, location),
+        bbox=bbox,
+        dimensions=dimensions,
+        location=location,
+        rotation_y=rotation_y,
+        score=np.full(n, np.nan) if scores is None else np.asarray(scores, dtype=np.float64).reshape(n),
+    )

@@ -150,3 +150,22 @@ def test_wrap_angle():
     assert np.allclose(g.wrap_angle(a), [-np.pi, -np.pi, -np.pi / 2, np.pi / 2, 0.1])
     assert np.allclose(g.wrap_angle(np.array([np.pi / 2, 0.8 * np.pi]), np.pi, -np.pi / 2),
                        [-np.pi / 2, -0.2 * np.pi])
+
+
+@pytest.mark.parametrize("fid", SAMPLE_IDS)
+def test_lidar_boxes_to_result_labels(kitti_root, fid, tmp_path):
+    paths, _, lab, cal = _frame(kitti_root, fid)
+    boxes = g.camera_to_lidar_boxes(lab.location, lab.dimensions, lab.rotation_y, cal)
+    scores = np.linspace(0.9, 0.5, len(lab))
+    res = g.lidar_boxes_to_labels(boxes, lab.type, scores, cal, paths.image_size())
+    assert list(res.type) == list(lab.type)
+    assert np.allclose(res.location, lab.location) and np.allclose(res.dimensions, lab.dimensions)
+    assert np.allclose(g.wrap_angle(res.rotation_y - lab.rotation_y), 0)
+    assert np.allclose(g.wrap_angle(res.alpha - lab.alpha), 0, atol=0.015)
+    untruncated = lab.truncated < 0.01
+    assert np.abs(res.bbox - lab.bbox)[untruncated].max() <= 12
+    # Written as a result file and read back: 16 columns, the same numbers to the file's precision.
+    out = tmp_path / f"{fid}.txt"
+    kitti.write_labels(out, res)
+    back = kitti.read_labels(out)
+    assert np.allclose(back.score, scores, atol=1e-4) and np.allclose(back.bbox, res.bbox, atol=0.006)

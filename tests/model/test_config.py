@@ -1,0 +1,48 @@
+"""The presets carry SPEC section 2's numbers; the config round-trips through JSON."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from model.config import Config, get_config
+
+
+def test_paper_preset_is_the_thesis():
+    c = get_config("paper")
+    assert c.grid_size == (704, 800, 20) and c.max_points_per_voxel == 8
+    assert c.bev_channels == 320 and c.output_grid == (100, 88) and c.output_stride == 8
+    assert [l[2] for l in c.net_layers if l[0] == "conv"] == [64, 128, 128, 64, 128, 256, 128, 256,
+                                                              512, 256, 512, 256, 512]
+    assert c.num_anchors_per_cell == 6 and c.head_channels == 66
+    assert (c.lambda_coord, c.lambda_noobj, c.ignore_iou, c.nms_iou, c.score_threshold) == (5, 0.5, 0.6, 0.5, 0.5)
+    assert c.anchor_for("Pedestrian").w == 0.5
+
+
+def test_fast_preset_starting_point():
+    c = get_config("fast")
+    assert c.grid_size == (352, 400, 10) and c.max_points_per_voxel == 16
+    assert c.bev_channels == 160 and c.output_grid == (50, 44)
+    paper = get_config("paper")
+    assert [l[2] for l in c.net_layers if l[0] == "conv"] == \
+        [l[2] // 2 for l in paper.net_layers if l[0] == "conv"]
+
+
+def test_json_round_trip_and_overrides():
+    c = get_config("fast", max_voxels=12345)
+    back = Config.from_dict(json.loads(json.dumps(c.to_dict())))
+    assert back == c and back.max_voxels == 12345
+    assert back.train == c.train and isinstance(back.train.scale, tuple)
+
+
+def test_bad_configs_are_refused():
+    with pytest.raises(ValueError, match="unknown preset"):
+        get_config("huge")
+    with pytest.raises(ValueError, match="whole number"):
+        get_config("paper", voxel_size=(0.3, 0.1, 0.2))
+    with pytest.raises(ValueError, match="max > min"):
+        get_config("paper", x_range=(10.0, 0.0))
+    with pytest.raises(ValueError, match="no anchor"):
+        get_config("paper", classes=("Car", "Tram"))
+    with pytest.raises(ValueError, match="unknown config keys"):
+        Config.from_dict({"preset": "paper", "colour": "red"})
