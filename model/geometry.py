@@ -149,15 +149,22 @@ def project_boxes_to_image(corners_rect: np.ndarray, calib: Calib,
 
 
 def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """points (N, >=3) LiDAR frame, boxes (M, 7) -> (N, M) bool: point n inside box m."""
+    """points (N, >=3) LiDAR frame, boxes (M, 7) -> (N, M) bool: point n inside box m.
+
+    One box at a time, each testing only the points inside its bird's-eye bounding square:
+    memory stays O(N) whatever M, and a box costs little more than that preselection."""
     pts = np.asarray(points, dtype=np.float64)[:, :3]
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    d = pts[:, None, :] - boxes[None, :, :3]  # (N, M, 3)
-    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    along = d[..., 0] * c + d[..., 1] * s
-    across = -d[..., 0] * s + d[..., 1] * c
-    return ((np.abs(along) <= boxes[:, 3] / 2) & (np.abs(across) <= boxes[:, 4] / 2)
-            & (np.abs(d[..., 2]) <= boxes[:, 5] / 2))
+    out = np.zeros((len(pts), len(boxes)), dtype=bool)
+    for m, (x, y, z, l, w, h, yaw) in enumerate(boxes):  # tens of boxes, never points
+        r = 0.5 * np.hypot(l, w)
+        near = np.flatnonzero((np.abs(pts[:, 0] - x) <= r) & (np.abs(pts[:, 1] - y) <= r))
+        d = pts[near] - (x, y, z)
+        c, s = np.cos(yaw), np.sin(yaw)
+        out[near, m] = ((np.abs(d[:, 0] * c + d[:, 1] * s) <= l / 2)
+                        & (np.abs(-d[:, 0] * s + d[:, 1] * c) <= w / 2)
+                        & (np.abs(d[:, 2]) <= h / 2))
+    return out
 
 
 def in_camera_fov(points: np.ndarray, calib: Calib, image_size: tuple[int, int]) -> np.ndarray:

@@ -213,6 +213,12 @@ def format_labels(labels: Labels) -> str:
     with_score = labels.has_score
     lines = []
     for i in range(len(labels)):
+        if labels.type[i] == "DontCare":
+            # KITTI's own form for a region: only the 2D box carries information.
+            box = " ".join(f"{v:.2f}" for v in labels.bbox[i])
+            lines.append(f"DontCare -1 -1 -10 {box} -1 -1 -1 -1000 -1000 -1000 -10"
+                         + (f" {labels.score[i]:.4f}" if with_score else ""))
+            continue
         occ = int(labels.occluded[i])
         fields = [
             str(labels.type[i]),
@@ -269,6 +275,9 @@ class FramePaths:
     root: Path
     frame_id: str
     split: str = "training"
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root)
 
     def _p(self, folder: str, ext: str) -> Path:
         return self.root / self.split / folder / f"{self.frame_id}.{ext}"
