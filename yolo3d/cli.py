@@ -36,7 +36,7 @@ def _eval(args: argparse.Namespace) -> int:
 
     result = evaluate(Path(args.gt), Path(args.pred),
                       split_file=Path(args.split) if args.split else None,
-                      classes=tuple(args.classes))
+                      classes=tuple(args.classes), missing=args.missing_pred)
     print(format_table(result))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -53,6 +53,54 @@ def _model_info(args: argparse.Namespace) -> int:
     from model.model_info import format_model_info
 
     print(format_model_info(get_config(args.preset)))
+    return 0
+
+
+def _train_config(args: argparse.Namespace):
+    """The preset, then a JSON config file, then the command line's explicit overrides."""
+    import dataclasses
+    import json
+
+    from model.config import Config, get_config
+
+    config = get_config(args.preset)
+    if args.config:
+        text = Path(args.config).read_text()
+        try:
+            overrides = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{args.config}: not valid JSON ({e})") from None
+        base = config.to_dict()
+        train = {**base["train"], **overrides.pop("train", {})}
+        config = Config.from_dict({**base, **overrides, "train": train})
+    train_over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
+                                    ("lr", args.lr), ("workers", args.workers),
+                                    ("val_every", args.val_every)) if v is not None}
+    if train_over:
+        config = config.replace(train=dataclasses.replace(config.train, **train_over))
+    if args.seed is not None:
+        config = config.replace(seed=args.seed)
+    return config, train_over
+
+
+def _train(args: argparse.Namespace) -> int:
+    from model.train import RunOptions, train
+
+    config, overrides = _train_config(args)
+    opts = RunOptions(data=Path(args.data), out=Path(args.out), resume=args.resume,
+                      device=args.device, max_train_frames=args.max_train_frames,
+                      max_val_frames=args.max_val_frames, steps_per_epoch=args.steps_per_epoch,
+                      progress=not args.quiet, extra=overrides)
+    train(config, opts)
+    return 0
+
+
+def _predict(args: argparse.Namespace) -> int:
+    from model.train import predict_to_dir
+
+    n = predict_to_dir(Path(args.checkpoint), Path(args.data), args.split, Path(args.out),
+                       score_threshold=args.score_threshold, device=args.device)
+    print(f"wrote {n} result files to {args.out}")
     return 0
 
 
@@ -88,7 +136,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", nargs="+", default=["Car", "Pedestrian", "Cyclist"])
     p.add_argument("--json", default=None, help="write the nested AP dictionary as JSON here")
     p.add_argument("--plots", default=None, help="write precision-recall PNGs into this folder")
+    p.add_argument("--missing-pred", choices=("error", "empty"), default="error",
+                   help="a frame without a result file: an error, as the devkit (default), or a "
+                        "frame with no detections")
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser("train", help="train the detector on a KITTI-layout data set")
+    p.add_argument("--data", required=True, help="KITTI-layout root with ImageSets/train.txt, val.txt")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, metrics, loss curve)")
+    p.add_argument("--preset", default="fast", help="paper or fast (default fast)")
+    p.add_argument("--config", default=None,
+                   help="JSON file of config fields overriding the preset (train.* nested under 'train')")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--workers", type=int, default=None, help="DataLoader worker processes")
+    p.add_argument("--val-every", type=int, default=None, help="validate every K epochs")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last.pt, exactly as it was configured "
+                        "(an explicit --epochs extends it)")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
+    p.add_argument("--max-train-frames", type=int, default=None, help="use only the first N train frames")
+    p.add_argument("--max-val-frames", type=int, default=None, help="use only the first N val frames")
+    p.add_argument("--steps-per-epoch", type=int, default=None, help="cap the steps of an epoch")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("predict", help="write KITTI result files for a split with a checkpoint")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="KITTI-layout root")
+    p.add_argument("--split", default="val", help="ImageSets name (default val)")
+    p.add_argument("--out", required=True, help="folder for the result files")
+    p.add_argument("--score-threshold", type=float, default=None,
+                   help="default: the config's evaluation threshold (low, to trace the PR curve)")
+    p.add_argument("--device", default=None)
+    p.set_defaults(func=_predict)
 
     p = sub.add_parser("model-info", help="parameters and multiply-accumulates per layer")
     p.add_argument("--preset", default="fast", help="paper or fast (default fast)")
@@ -100,6 +183,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except BrokenPipeError:
+        # Output piped into `head` and the reader left: not an error of ours or the user's.
+        sys.stderr.close()
+        return 0
     except (FileNotFoundError, ValueError) as e:
         # A user's mistake (a missing file, a malformed label) gets one clear line, no traceback.
         print(f"yolo3d {args.command}: error: {e}", file=sys.stderr)
