@@ -7,6 +7,8 @@ stack) and 3DNet (a YOLOv2-style CNN over the bird's-eye view), plus the scatter
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -115,6 +117,11 @@ class ThreeDNet(nn.Module):
             cin = cout
         self.body = nn.Sequential(*layers)
         self.head = nn.Conv2d(cin, config.head_channels, 1)
+        # Start every objectness at 1 %: with thousands of empty predictors per object, an
+        # initial 50 % would make the no-object term swamp the first steps (as in RetinaNet).
+        with torch.no_grad():
+            per_anchor = 8 + len(config.classes)
+            self.head.bias[7::per_anchor].fill_(-math.log(99.0))
 
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
         """grid (B, C*D, H, W) -> head (B, B_a*(8+K), H/s, W/s)."""

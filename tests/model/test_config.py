@@ -19,13 +19,14 @@ def test_paper_preset_is_the_thesis():
     assert c.anchor_for("Pedestrian").w == 0.5
 
 
-def test_fast_preset_starting_point():
+def test_fast_preset():
+    # SPEC's fast row (voxels, T, grid), with the widths tuned to a quarter (docs/fast_preset.md).
     c = get_config("fast")
     assert c.grid_size == (352, 400, 10) and c.max_points_per_voxel == 16
     assert c.bev_channels == 160 and c.output_grid == (50, 44)
     paper = get_config("paper")
     assert [l[2] for l in c.net_layers if l[0] == "conv"] == \
-        [l[2] // 2 for l in paper.net_layers if l[0] == "conv"]
+        [l[2] // 4 for l in paper.net_layers if l[0] == "conv"]
 
 
 def test_json_round_trip_and_overrides():

@@ -1,0 +1,384 @@
+"""Training, validation and prediction with PyTorch.
+
+    yolo3d train --data DIR --preset fast --epochs N --out runs/NAME [--config F.json] [--resume]
+    yolo3d predict --checkpoint C --data DIR --split val --out DIR
+
+A run folder holds `last.pt` (every epoch), `best.pt` (best validation Car AP_3D moderate R40),
+`metrics.csv` (one row per epoch: mean loss terms, learning rate, validation APs), `steps.csv`
+(loss terms of every step), `loss.png` and `config.json`. Checkpoints hold only tensors and
+plain Python values, so they load with `torch.load(..., weights_only=True)`.
+
+Several GPUs or machines: `torchrun --nproc_per_node G -m yolo3d.cli train ...` runs
+DistributedDataParallel (NCCL on CUDA, gloo on CPU); rank 0 validates and writes.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from model import geometry, kitti
+from model.coding import decode_head, make_anchors
+from model.config import Config
+from model.dataset import KittiDataset, collate, load_frame
+from model.evaluation import evaluate_labels
+from model.loss import yolo_loss
+from model.networks import Yolo3D
+from model.nms import select_detections
+from model.targets import ignore_mask
+from model.voxelize import voxelize
+
+CHECKPOINT_FORMAT = "yolo3d-checkpoint-1"
+LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "total")
+VAL_KEYS = tuple(f"{m}_{r}_{d}" for m in ("bev", "3d") for r in ("R11", "R40")
+                 for d in ("easy", "moderate", "hard"))
+
+
+@dataclass
+class RunOptions:
+    """What a run does beyond the config: where, on what, how long."""
+
+    data: Path
+    out: Path
+    resume: bool = False
+    device: str | None = None  # default: cuda when available, else cpu
+    max_train_frames: int | None = None
+    max_val_frames: int | None = None
+    steps_per_epoch: int | None = None  # cap, for smoke tests
+    progress: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+def lr_at(step: int, total: int, config: Config) -> float:
+    """One-cycle schedule: linear warm-up to the peak, then cosine down to 1/100 of it."""
+    t = config.train
+    warm = max(1, int(total * t.warmup_fraction))
+    if step < warm:
+        return t.lr * (0.1 + 0.9 * step / warm)
+    progress = min(1.0, (step - warm) / max(1, total - warm))
+    return t.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def split_ids(root: Path, name: str) -> list[str]:
+    path = Path(root) / "ImageSets" / f"{name}.txt"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: a KITTI-layout root needs ImageSets/{name}.txt")
+    return kitti.read_image_set(path)
+
+
+def batch_ignore(head: torch.Tensor, batch: dict, anchors: np.ndarray, config: Config) -> torch.Tensor:
+    """Predictors whose decoded box overlaps a ground truth or a box to ignore above
+    config.ignore_iou: (B, H, W, A) bool, left out of the no-object term."""
+    out = []
+    h = head.detach().float().cpu().numpy()
+    for b in range(h.shape[0]):
+        boxes, _, _ = decode_head(h[b], anchors, config)
+        targets = np.concatenate([batch["gt_boxes"][b], batch["ignore_boxes"][b]])
+        out.append(ignore_mask(boxes.reshape(-1, 7), targets, config.ignore_iou).reshape(boxes.shape[:3]))
+    return torch.from_numpy(np.stack(out))
+
+
+@torch.no_grad()
+def predict_points(model: nn.Module, points: np.ndarray, anchors: np.ndarray, config: Config,
+                   device: torch.device, score_threshold: float):
+    """points (N, 4) -> nms.Detections, with the PyTorch model (eval mode)."""
+    vox = voxelize(points, config)
+    coords = np.concatenate([np.zeros((len(vox.coords), 1), np.int64), vox.coords.astype(np.int64)], 1)
+    head = model(torch.from_numpy(vox.voxels).to(device),
+                 torch.from_numpy(vox.num_points.astype(np.int64)).to(device),
+                 torch.from_numpy(coords).to(device), 1)
+    boxes, objectness, probs = decode_head(head[0].float().cpu().numpy(), anchors, config)
+    return select_detections(boxes, objectness, probs, score_threshold, config.nms_iou)
+
+
+def predict_frames(model: nn.Module, root: Path, frame_ids: list[str], config: Config,
+                   device: torch.device, score_threshold: float, progress: bool = False):
+    """Run the model over frames -> (ground-truth Labels list, result Labels list)."""
+    from tqdm import tqdm
+
+    model.eval()
+    anchors = make_anchors(config)
+    gts, dts = [], []
+    for fid in tqdm(frame_ids, desc="predict", disable=not progress, leave=False):
+        paths = kitti.FramePaths(Path(root), fid)
+        frame = load_frame(root, fid, config)
+        det = predict_points(model, frame.points, anchors, config, device, score_threshold)
+        calib = kitti.read_calib(paths.calib)
+        names = np.array([config.classes[c] for c in det.classes], dtype=object)
+        dts.append(geometry.lidar_boxes_to_labels(det.boxes, names, det.scores, calib,
+                                                  paths.image_size()))
+        gts.append(kitti.read_labels(paths.label) if paths.label.exists() else kitti.Labels())
+    return gts, dts
+
+
+def validation_aps(gts, dts, config: Config) -> dict[str, float]:
+    """Car AP_BEV and AP_3D (strict thresholds), R11 and R40, easy / moderate / hard."""
+    result = evaluate_labels(gts, dts, classes=("Car",)).to_json()["ap"]["strict"]["Car"]
+    # The devkit leaves a class without a single detection unevaluated (None): for a model
+    # being trained that is an AP of 0.
+    return {f"{m}_{r}_{d}": float(result[m][r][d] or 0.0) for m in ("bev", "3d")
+            for r in ("R11", "R40") for d in ("easy", "moderate", "hard")}
+
+
+def _distributed() -> tuple[int, int, int]:
+    """(rank, world size, local rank) from torchrun's environment; (0, 1, 0) alone."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def _param_checksum(model: nn.Module) -> float:
+    return float(sum(p.detach().double().sum() for p in model.parameters()))
+
+
+def _plot_losses(steps_csv: Path, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(steps_csv) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    step = np.array([int(r["step"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
+    for term in LOSS_TERMS:
+        y = np.array([float(r[term]) for r in rows])
+        k = max(1, len(y) // 50)  # a running mean keeps the curve readable
+        smooth = np.convolve(y, np.ones(k) / k, mode="valid")
+        ax.plot(step[k - 1:], smooth, label=term, lw=2 if term == "total" else 1)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss (per frame)")
+    ax.legend(ncol=4, fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def save_checkpoint(path: Path, model: nn.Module, optimizer, scaler, config: Config, epoch: int,
+                    step: int, best: float, history: list[dict], data: str) -> None:
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "config": config.to_dict(),
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scaler": scaler.state_dict(),
+        "epoch": epoch,
+        "step": step,
+        "best": best,
+        "history": history,
+        "data": data,
+        "torch": torch.__version__,
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # a crash mid-write never leaves a torn checkpoint
+
+
+def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> dict:
+    """A checkpoint, loaded with weights_only=True; a clear error when it is not one of ours."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint {path} not found")
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # torch raises several types for a corrupt or foreign file
+        raise ValueError(f"{path} is not a readable yolo3d checkpoint: {e}") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a yolo3d checkpoint (format {CHECKPOINT_FORMAT})")
+    return state
+
+
+def model_from_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[Yolo3D, Config, dict]:
+    state = load_checkpoint(path, device)
+    config = Config.from_dict(state["config"])
+    model = Yolo3D(config).to(device)
+    model.load_state_dict(state["model"])
+    return model.eval(), config, state
+
+
+def train(config: Config, opts: RunOptions) -> dict:
+    """Train (or resume) a run; returns the last epoch's summary."""
+    from tqdm import tqdm
+
+    rank, world, local_rank = _distributed()
+    cuda = torch.cuda.is_available() and opts.device != "cpu"
+    device = torch.device(opts.device or (f"cuda:{local_rank}" if cuda else "cpu"))
+    if world > 1:
+        torch.distributed.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    out = Path(opts.out)
+    is_main = rank == 0
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+
+    start_epoch, step, best, history = 0, 0, -1.0, []
+    state = None
+    if opts.resume:
+        state = load_checkpoint(out / "last.pt", device)
+        config = Config.from_dict(state["config"])  # a resumed run keeps its own config...
+        if "epochs" in opts.extra:  # ...unless told to run longer
+            config = config.replace(train=dataclasses.replace(config.train, epochs=opts.extra["epochs"]))
+        start_epoch, step, best, history = state["epoch"], state["step"], state["best"], state["history"]
+
+    torch.manual_seed(config.seed)
+    train_ids = split_ids(opts.data, "train")[: opts.max_train_frames]
+    val_ids = split_ids(opts.data, "val")[: opts.max_val_frames]
+    dataset = KittiDataset(opts.data, train_ids, config, train=True)
+    model = Yolo3D(config).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.train.lr,
+                                  weight_decay=config.train.weight_decay)
+    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda")
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scaler.load_state_dict(state["scaler"])
+    net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
+
+    per_rank = math.ceil(len(dataset) / world)
+    steps_per_epoch = math.ceil(per_rank / config.train.batch_size)
+    if opts.steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, opts.steps_per_epoch)
+    total_steps = steps_per_epoch * config.train.epochs
+    anchors = make_anchors(config)
+    if is_main:
+        (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+
+    summary: dict = {}
+    for epoch in range(start_epoch, config.train.epochs):
+        dataset.set_epoch(epoch)
+        if world > 1:
+            sampler = torch.utils.data.distributed.DistributedSampler(dataset, world, rank,
+                                                                      shuffle=True, seed=config.seed)
+            sampler.set_epoch(epoch)
+        else:
+            sampler = torch.utils.data.RandomSampler(
+                dataset, generator=torch.Generator().manual_seed(config.seed * 100003 + epoch))
+        loader = torch.utils.data.DataLoader(
+            dataset, batch_size=config.train.batch_size, sampler=sampler, collate_fn=collate,
+            num_workers=config.train.workers, persistent_workers=False,
+            pin_memory=device.type == "cuda")
+        net.train()
+        sums = {k: 0.0 for k in LOSS_TERMS}
+        n_steps = 0
+        t0 = time.time()
+        bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch + 1}/{config.train.epochs}",
+                   disable=not (opts.progress and is_main), dynamic_ncols=True)
+        for i, batch in enumerate(bar):
+            if i >= steps_per_epoch:
+                break
+            lr = lr_at(step, total_steps, config)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            with torch.autocast(device_type=device.type, dtype=torch.float16,
+                                enabled=device.type == "cuda"):
+                head = net(batch["voxels"].to(device), batch["num_points"].to(device),
+                           batch["coords"].to(device), batch["batch_size"])
+            ignore = batch_ignore(head, batch, anchors, config).to(device)
+            terms = yolo_loss(head.float(), batch["obj"].to(device), batch["box"].to(device),
+                              batch["cls"].to(device), ignore, config)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(terms["total"]).backward()
+            scaler.unscale_(optimizer)
+            nn.utils.clip_grad_norm_(model.parameters(), config.train.grad_clip)
+            scaler.step(optimizer)
+            scaler.update()
+            values = {k: float(v.detach()) for k, v in terms.items()}
+            for k in LOSS_TERMS:
+                sums[k] += values[k]
+            n_steps += 1
+            step += 1
+            if is_main:
+                _append_csv(out / "steps.csv", {"epoch": epoch + 1, "step": step, "lr": lr, **values})
+                bar.set_postfix({k: f"{values[k]:.3f}" for k in ("total", "coord", "obj", "noobj", "cls")})
+        bar.close()
+
+        row = {"epoch": epoch + 1, "step": step, "lr": lr_at(step, total_steps, config),
+               "seconds": round(time.time() - t0, 1),
+               **{k: sums[k] / max(1, n_steps) for k in LOSS_TERMS}}
+        if world > 1:
+            sums_all = [None] * world
+            torch.distributed.all_gather_object(sums_all, _param_checksum(model))
+            row["rank_checksums"] = json.dumps(sums_all)
+        if is_main:
+            validate_now = val_ids and ((epoch + 1) % config.train.val_every == 0
+                                        or epoch + 1 == config.train.epochs)
+            if validate_now:
+                gts, dts = predict_frames(model, opts.data, val_ids, config, device,
+                                          config.eval_score_threshold, progress=opts.progress)
+                row.update(validation_aps(gts, dts, config))
+            history.append(row)
+            _append_csv(out / "metrics.csv", row)
+            score = row.get("3d_R40_moderate", -1.0)
+            save_checkpoint(out / "last.pt", model, optimizer, scaler, config, epoch + 1, step,
+                            max(best, score), history, str(opts.data))
+            if validate_now and score > best:
+                best = score
+                save_checkpoint(out / "best.pt", model, optimizer, scaler, config, epoch + 1, step,
+                                best, history, str(opts.data))
+            _plot_losses(out / "steps.csv", out / "loss.png")
+            if opts.progress:
+                print(format_epoch(row), flush=True)
+        summary = row
+    if world > 1:
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+    return summary
+
+
+def format_epoch(row: dict) -> str:
+    parts = [f"epoch {row['epoch']}", f"loss {row['total']:.4f}"]
+    parts += [f"{k} {row[k]:.4f}" for k in LOSS_TERMS[:-1]]
+    if "3d_R40_moderate" in row:
+        parts.append("Car AP_BEV R40 e/m/h " + "/".join(f"{row[f'bev_R40_{d}']:.2f}" for d in ("easy", "moderate", "hard")))
+        parts.append("AP_3D R40 e/m/h " + "/".join(f"{row[f'3d_R40_{d}']:.2f}" for d in ("easy", "moderate", "hard")))
+    return ", ".join(parts)
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.exists()
+    if not new:
+        with open(path) as f:
+            header = next(csv.reader(f), [])
+        if header != list(row):
+            # Columns changed (validation columns appear on the first validated epoch): rewrite.
+            with open(path) as f:
+                rows = list(csv.DictReader(f))
+            keys = list(dict.fromkeys([*header, *row]))
+            with open(path, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=keys)
+                w.writeheader()
+                w.writerows(rows)
+                w.writerow(row)
+            return
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def predict_to_dir(checkpoint: Path, data: Path, split: str, out: Path,
+                   score_threshold: float | None = None, device: str | None = None,
+                   progress: bool = True) -> int:
+    """Write KITTI result files for a split; returns the number of frames written."""
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    model, config, _ = model_from_checkpoint(checkpoint, dev)
+    ids = split_ids(data, split)
+    thr = config.eval_score_threshold if score_threshold is None else score_threshold
+    _, dts = predict_frames(model, data, ids, config, dev, thr, progress=progress)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for fid, labels in zip(ids, dts):
+        kitti.write_labels(out / f"{fid}.txt", labels)
+    return len(ids)
