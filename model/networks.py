@@ -29,7 +29,7 @@ class MaskedLinearBN(nn.Module):
     def __init__(self, a: int, b: int):
         super().__init__()
         self.linear = nn.Linear(a, b, bias=False)
-        self.bn = nn.BatchNorm1d(b, eps=1e-3, momentum=0.01)
+        self.bn = nn.BatchNorm1d(b, eps=1e-3, momentum=0.1)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """x (N, T, a), mask (N, T) -> (N, T, b), zero in padded slots."""
@@ -112,7 +112,7 @@ class ThreeDNet(nn.Module):
                 continue
             _, k, cout = spec
             layers += [nn.Conv2d(cin, cout, k, padding=k // 2, bias=False),
-                       nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01),
+                       nn.BatchNorm2d(cout, eps=1e-3, momentum=0.1),
                        nn.LeakyReLU(0.1, inplace=True)]
             cin = cout
         self.body = nn.Sequential(*layers)
@@ -121,7 +121,7 @@ class ThreeDNet(nn.Module):
         # initial 50 % would make the no-object term swamp the first steps (as in RetinaNet).
         with torch.no_grad():
             per_anchor = 8 + len(config.classes)
-            self.head.bias[7::per_anchor].fill_(-math.log(99.0))
+            self.head.bias[7::per_anchor].fill_(-math.log(9.0))
 
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
         """grid (B, C*D, H, W) -> head (B, B_a*(8+K), H/s, W/s)."""

@@ -54,6 +54,7 @@ class RunOptions:
     max_train_frames: int | None = None
     max_val_frames: int | None = None
     steps_per_epoch: int | None = None  # cap, for smoke tests
+    stop_after: int | None = None  # epochs to run in this invocation; --resume continues
     progress: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -179,7 +180,7 @@ def save_checkpoint(path: Path, model: nn.Module, optimizer, scaler, config: Con
         "best": best,
         "history": history,
         "data": data,
-        "torch": torch.__version__,
+        "torch": str(torch.__version__),
     }
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
@@ -255,7 +256,10 @@ def train(config: Config, opts: RunOptions) -> dict:
         (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
 
     summary: dict = {}
-    for epoch in range(start_epoch, config.train.epochs):
+    last_epoch = config.train.epochs
+    if opts.stop_after is not None:
+        last_epoch = min(last_epoch, start_epoch + opts.stop_after)
+    for epoch in range(start_epoch, last_epoch):
         dataset.set_epoch(epoch)
         if world > 1:
             sampler = torch.utils.data.distributed.DistributedSampler(dataset, world, rank,

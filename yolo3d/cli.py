@@ -90,6 +90,7 @@ def _train(args: argparse.Namespace) -> int:
     opts = RunOptions(data=Path(args.data), out=Path(args.out), resume=args.resume,
                       device=args.device, max_train_frames=args.max_train_frames,
                       max_val_frames=args.max_val_frames, steps_per_epoch=args.steps_per_epoch,
+                      stop_after=args.stop_after_epochs,
                       progress=not args.quiet, extra=overrides)
     train(config, opts)
     return 0
@@ -160,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-train-frames", type=int, default=None, help="use only the first N train frames")
     p.add_argument("--max-val-frames", type=int, default=None, help="use only the first N val frames")
     p.add_argument("--steps-per-epoch", type=int, default=None, help="cap the steps of an epoch")
+    p.add_argument("--stop-after-epochs", type=int, default=None,
+                   help="run at most N epochs now (a time-boxed session); --resume continues")
     p.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines")
     p.set_defaults(func=_train)
 

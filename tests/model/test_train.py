@@ -1,0 +1,136 @@
+"""Training: it learns, it resumes exactly, checkpoints load safely, two ranks stay in step."""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model import kitti
+from model.config import get_config
+from model.dataset import KittiDataset, collate, load_frame
+from model.synthetic import generate_dataset
+from model.train import RunOptions, load_checkpoint, lr_at, model_from_checkpoint, train
+from tests.conftest import REPO
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    """Four synthetic frames; val lists the same frames as train (for overfitting)."""
+    root = tmp_path_factory.mktemp("synth")
+    generate_dataset(root, frames=4, seed=7, workers=2, val_fraction=0.0, progress=False)
+    kitti.write_image_set(root / "ImageSets" / "val.txt",
+                          kitti.read_image_set(root / "ImageSets" / "train.txt"))
+    return root
+
+
+def small_config(epochs: int, lr: float = 5e-3, augment: bool = False):
+    """The fast preset on a 35 x 38 m patch: the same network, a quarter of the cells."""
+    cfg = get_config("fast", x_range=(0.0, 35.2), y_range=(-19.2, 19.2), max_voxels=12000)
+    t = dataclasses.replace(cfg.train, epochs=epochs, batch_size=2, lr=lr, workers=0,
+                            val_every=1000, warmup_fraction=0.05)
+    if not augment:
+        t = dataclasses.replace(t, flip_probability=0.0, rotation=0.0, scale=(1.0, 1.0),
+                                object_shift=0.0, object_rotation=0.0)
+    return cfg.replace(train=t)
+
+
+def test_it_learns_to_detect_the_cars_it_saw(tiny_data, tmp_path):
+    row = train(small_config(epochs=100), RunOptions(data=tiny_data, out=tmp_path, progress=False))
+    # R40 with n valid ground truths tops out at about n / 40 (the devkit's threshold sampling):
+    # these frames hold 21 moderate cars, so 52.5 is perfect. An untrained or broken model
+    # scores 0; a target or loss bug cannot get near 35.
+    assert row["bev_R40_moderate"] >= 35.0, row
+    assert row["total"] < 3.0
+    history = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert len(history) == 100 and float(history[0]["total"]) > 5 * float(history[-1]["total"])
+    assert (tmp_path / "loss.png").stat().st_size > 5000 and (tmp_path / "best.pt").exists()
+
+
+def test_resume_continues_exactly(tiny_data, tmp_path):
+    cfg = small_config(epochs=2, augment=True)
+    straight = train(cfg, RunOptions(data=tiny_data, out=tmp_path / "a", progress=False,
+                                     steps_per_epoch=2, max_val_frames=1))
+    train(cfg, RunOptions(data=tiny_data, out=tmp_path / "b", progress=False, steps_per_epoch=2,
+                          max_val_frames=1, stop_after=1))
+    assert load_checkpoint(tmp_path / "b" / "last.pt")["epoch"] == 1
+    resumed = train(cfg, RunOptions(data=tiny_data, out=tmp_path / "b", progress=False,
+                                    steps_per_epoch=2, max_val_frames=1, resume=True))
+    a = load_checkpoint(tmp_path / "a" / "last.pt")
+    b = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert a["epoch"] == b["epoch"] == 2 and a["step"] == b["step"] == 4
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    assert straight["total"] == resumed["total"]
+
+
+def test_checkpoint_loads_weights_only_and_refuses_others(tiny_data, tmp_path):
+    train(small_config(epochs=1), RunOptions(data=tiny_data, out=tmp_path, progress=False,
+                                             steps_per_epoch=1, max_val_frames=1))
+    state = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert state["config"]["preset"] == "fast" and state["epoch"] == 1
+    model, cfg, _ = model_from_checkpoint(tmp_path / "last.pt")
+    assert cfg.x_range == (0.0, 35.2) and not model.training
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable yolo3d checkpoint"):
+        load_checkpoint(bad)
+    torch.save({"weights": torch.zeros(2)}, bad)
+    with pytest.raises(ValueError, match="not a yolo3d checkpoint"):
+        load_checkpoint(bad)
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "none.pt")
+
+
+def test_two_ranks_stay_in_step(tiny_data, tmp_path):
+    config = tmp_path / "cfg.json"
+    cfg = small_config(epochs=2).to_dict()
+    config.write_text(json.dumps({k: cfg[k] for k in ("x_range", "y_range", "max_voxels", "train")}))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+         str(29500 + os.getpid() % 1000), "-m", "yolo3d.cli", "train", "--data", str(tiny_data),
+         "--out", str(tmp_path / "run"), "--preset", "fast", "--config", str(config),
+         "--steps-per-epoch", "2", "--max-val-frames", "1", "--quiet", "--device", "cpu"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert len(rows) == 2
+    for row in rows:
+        sums = json.loads(row["rank_checksums"])
+        assert len(sums) == 2 and sums[0] == sums[1]
+    assert rows[0]["rank_checksums"] != rows[1]["rank_checksums"]  # the weights did move
+
+
+def test_dataset_items_and_batches(tiny_data):
+    cfg = small_config(epochs=1, augment=True)
+    frame = load_frame(tiny_data, "000000", cfg)
+    labels = kitti.read_labels(tiny_data / "training" / "label_2" / "000000.txt")
+    n_learn = int(np.isin(labels.type, cfg.classes).sum())
+    assert len(frame.boxes) + (frame.ignore.shape[0] - int((labels.type == "Van").sum())) == n_learn
+    assert set(frame.classes.tolist()) <= {0, 1, 2}
+    ds = KittiDataset(tiny_data, ["000000", "000001"], cfg, train=True)
+    a, b = ds[0], ds[0]
+    assert np.array_equal(a["voxels"], b["voxels"])  # augmentation seeded by (seed, epoch, index)
+    ds.set_epoch(1)
+    assert not np.array_equal(ds[0]["voxels"], a["voxels"])
+    batch = collate([ds[0], ds[1]])
+    assert batch["coords"].shape[1] == 4 and set(batch["coords"][:, 0].tolist()) == {0, 1}
+    h, w = cfg.output_grid
+    assert batch["obj"].shape == (2, h, w, cfg.num_anchors_per_cell)
+    assert batch["voxels"].shape[1:] == (cfg.max_points_per_voxel, 7)
+
+
+def test_learning_rate_schedule():
+    cfg = small_config(epochs=1)
+    lrs = [lr_at(s, 100, cfg) for s in range(101)]
+    assert lrs[0] == pytest.approx(cfg.train.lr * 0.1)
+    assert max(lrs) == pytest.approx(cfg.train.lr, rel=1e-3)
+    assert lrs[-1] == pytest.approx(cfg.train.lr * 0.01)
