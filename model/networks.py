@@ -96,7 +96,9 @@ def scatter_to_bev(features: torch.Tensor, coords: torch.Tensor, batch_size: int
     cell = coords[:, 2] * w + coords[:, 3]
     chan = torch.arange(c, device=features.device)[None, :] * d + coords[:, 1:2]  # (N, C)
     flat[coords[:, 0:1].expand(-1, c), cell[:, None].expand(-1, c), chan] = features
-    return flat.permute(0, 2, 1).reshape(batch_size, c * d, h, w)
+    # (B, H, W, C*D) viewed as (B, C*D, H, W): channels-last memory, which the CPU convolutions
+    # run about twice as fast on, and no transpose is paid for it.
+    return flat.view(batch_size, h, w, c * d).permute(0, 3, 1, 2)
 
 
 class ThreeDNet(nn.Module):
@@ -135,7 +137,7 @@ class Yolo3D(nn.Module):
         super().__init__()
         self.config = config
         self.fln = FeatureLearningNetwork(config)
-        self.net = ThreeDNet(config)
+        self.net = ThreeDNet(config).to(memory_format=torch.channels_last)
 
     def forward(self, voxels: torch.Tensor, num_points: torch.Tensor, coords: torch.Tensor,
                 batch_size: int) -> torch.Tensor:
