@@ -1,0 +1,216 @@
+"""Benchmark: the NumPy voxelizer against spconv's C++ PointToVoxel, on the real KITTI frames.
+
+    /work/bench-venv/bin/python benchmarks/bench_voxelize.py            # with spconv
+    .venv/bin/python benchmarks/bench_voxelize.py                       # NumPy and floor only
+
+For each preset and frame, in interleaved order (the variants of one round run back to back, in
+an order that rotates from round to round), it times:
+- numpy:   model.voxelize.voxelize (crop, group, sample, cap, 7 features), the whole job.
+- spconv:  spconv.pytorch.utils.PointToVoxel on CPU (crop, group, first T points per voxel,
+           4 raw features), then model.voxelize.point_features on its output, so both columns
+           produce the same (V, T, 7) features. Its two parts are also reported apart.
+- floor:   the memory traffic of the job and nothing else: copying the frame's points once and
+           writing an output-sized array once, into buffers allocated beforehand.
+Medians over all rounds and frames, in ms per frame, one thread, with the minor page faults per
+frame beside them (fresh pages are expensive on this VM and show up as time). spconv is
+installed only in its own virtual environment (see docs/voxelizer.md), never as a project
+dependency; without it the table says so and shows the NumPy and floor columns.
+"""
+from __future__ import annotations
+
+import os
+
+# One thread everywhere, set before NumPy or torch load their thread pools.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import resource  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from model.config import get_config  # noqa: E402
+from model.kitti import FramePaths, frame_ids, read_velodyne  # noqa: E402
+from model.voxelize import point_features, voxelize  # noqa: E402
+
+
+def load_spconv():
+    """(torch, PointToVoxel) or (None, reason)."""
+    try:
+        import torch
+        from spconv.pytorch.utils import PointToVoxel
+    except Exception as e:  # ImportError, or a broken binary wheel
+        return None, f"{type(e).__name__}: {e}"
+    torch.set_num_threads(1)
+    return torch, PointToVoxel
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv) -> dict:
+    cfg = get_config(preset)
+    t = cfg.max_points_per_voxel
+    variants = {}
+
+    def run_numpy(pts):
+        return voxelize(pts, cfg)
+
+    variants["numpy"] = run_numpy
+
+    if spconv[0] is not None:
+        torch, PointToVoxel = spconv
+        gen = PointToVoxel(
+            vsize_xyz=list(cfg.voxel_size),
+            coors_range_xyz=[cfg.x_range[0], cfg.y_range[0], cfg.z_range[0],
+                             cfg.x_range[1], cfg.y_range[1], cfg.z_range[1]],
+            num_point_features=4,
+            max_num_voxels=cfg.max_voxels,
+            max_num_points_per_voxel=t,
+        )
+        parts = {"spconv only": [], "features only": []}
+
+        def run_spconv(pts):
+            t0 = time.perf_counter()
+            vox, coords, num = gen(torch.from_numpy(pts))
+            t1 = time.perf_counter()
+            feats = point_features(vox.numpy(), num.numpy())
+            t2 = time.perf_counter()
+            parts["spconv only"].append(t1 - t0)
+            parts["features only"].append(t2 - t1)
+            return feats, coords, num
+
+        variants["spconv+features"] = run_spconv
+
+    # The floor: buffers allocated once, so only the traffic is timed.
+    sizes = []
+    for pts in frames:
+        v = voxelize(pts, cfg)
+        sizes.append((pts.nbytes, v.voxels.nbytes + v.num_points.nbytes + v.coords.nbytes))
+    floor_bufs = [(np.empty_like(pts), np.empty(out // 4 + 1, dtype=np.float32))
+                  for pts, (_, out) in zip(frames, sizes)]
+
+    def run_floor(i):
+        dst, out = floor_bufs[i]
+        np.copyto(dst, frames[i])
+        out.fill(0.0)
+
+    names = list(variants) + ["floor"]
+    times = {name: [] for name in names}
+    faults = {name: 0 for name in names}
+    counts = {name: [] for name in variants}
+    for name, fn in variants.items():  # warm-up: first calls allocate and fault pages
+        for pts in frames:
+            fn(pts)
+    if spconv[0] is not None:
+        parts["spconv only"].clear()
+        parts["features only"].clear()
+    for r in range(rounds):
+        for i, pts in enumerate(frames):
+            order = names[r % len(names):] + names[: r % len(names)]
+            for name in order:
+                f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+                if name == "floor":
+                    t0 = time.perf_counter()
+                    run_floor(i)
+                    times[name].append(time.perf_counter() - t0)
+                    faults[name] += resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+                    continue
+                t0 = time.perf_counter()
+                res = variants[name](pts)
+                times[name].append(time.perf_counter() - t0)
+                faults[name] += resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+                if r == 0:
+                    counts[name].append(res.num_voxels if name == "numpy" else len(res[2]))
+                del res
+    med = {name: 1e3 * float(np.median(v)) for name, v in times.items()}
+    if spconv[0] is not None:
+        med.update({name: 1e3 * float(np.median(v)) for name, v in parts.items()})
+    per_frame = {name: f / (rounds * len(frames)) for name, f in faults.items()}
+    return {"config": cfg, "median_ms": med, "voxels": counts, "faults": per_frame,
+            "points": [len(p) for p in frames]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "kitti_samples",
+                    help="KITTI layout with training/velodyne/*.bin (default: %(default)s)")
+    ap.add_argument("--rounds", type=int, default=100, help="rounds over all frames (default 100)")
+    ap.add_argument("--presets", nargs="+", default=["paper", "fast"])
+    args = ap.parse_args(argv)
+
+    ids = frame_ids(args.kitti_root)
+    if not ids:
+        print(f"no velodyne frames under {args.kitti_root}/training/velodyne", file=sys.stderr)
+        return 2
+    frames = [read_velodyne(FramePaths(args.kitti_root, i).velodyne) for i in ids]
+    spconv = load_spconv()
+
+    load0 = os.getloadavg()
+    print(f"# bench_voxelize: {len(frames)} KITTI frames ({', '.join(ids)}; "
+          f"{min(map(len, frames))}-{max(map(len, frames))} points), {args.rounds} rounds")
+    print(f"# {cpu_name()}, {os.cpu_count()} cores; Python {platform.python_version()}, "
+          f"NumPy {np.__version__}; one thread")
+    if spconv[0] is None:
+        print(f"# spconv NOT available ({spconv[1]}): only the NumPy and floor columns are "
+              f"measured. Install it in its own environment (docs/voxelizer.md) to compare.")
+    else:
+        import spconv as spconv_pkg
+        print(f"# spconv {getattr(spconv_pkg, '__version__', '?')} (CPU PointToVoxel), "
+              f"torch {spconv[0].__version__}")
+    print(f"# load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
+
+    results = [bench_preset(p, frames, args.rounds, spconv) for p in args.presets]
+    load1 = os.getloadavg()
+
+    for res in results:
+        cfg, med = res["config"], res["median_ms"]
+        w, h, d = cfg.grid_size
+        print()
+        print(f"## preset {cfg.preset}: voxel {cfg.voxel_size} m, grid {w}x{h}x{d}, "
+              f"T={cfg.max_points_per_voxel}, max_voxels={cfg.max_voxels}")
+        print(f"voxels per frame: numpy {res['voxels']['numpy']}"
+              + (f", spconv {res['voxels']['spconv+features']}" if spconv[0] is not None else ""))
+        print()
+        print("| variant | median ms / frame | vs numpy | page faults / frame |")
+        print("| --- | ---: | ---: | ---: |")
+        flt = res["faults"]
+        rows = [("numpy voxelize (all of it)", med["numpy"], flt["numpy"])]
+        if spconv[0] is not None:
+            rows += [("spconv PointToVoxel + point_features", med["spconv+features"],
+                      flt["spconv+features"]),
+                     ("  of which spconv PointToVoxel", med["spconv only"], None),
+                     ("  of which point_features (NumPy)", med["features only"], None)]
+        rows.append(("memory floor (copy points + write output once)", med["floor"],
+                     flt["floor"]))
+        for name, ms, f in rows:
+            f = "" if f is None else f"{f:.0f}"
+            print(f"| {name} | {ms:.3f} | {ms / med['numpy']:.2f}x | {f} |")
+        print()
+        if spconv[0] is not None:
+            ratio = med["numpy"] / med["spconv+features"]
+            verdict = "meets" if ratio <= 0.8 else "misses"
+            print(f"numpy / (spconv + features) = {ratio:.2f} ({verdict} the 0.8 target)")
+        print(f"numpy / floor = {med['numpy'] / med['floor']:.1f}x "
+              f"({med['numpy'] - med['floor']:.2f} ms above the floor)")
+    print()
+    print(f"# load average at end: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
