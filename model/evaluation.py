@@ -107,8 +107,12 @@ class EvalResult:
 
     def to_json(self) -> dict:
         """{"ap": {SET: {CLASS: {METRIC: {"R11"|"R40": {DIFFICULTY: AP}}}}},
-        "num_valid_gt": {CLASS: {DIFFICULTY: count}}}; AP in percent, null where not evaluated."""
-        ap = {s: {c: {m: {r: dict(self.ap[s][c][m][r]) for r in ("R11", "R40")}
+        "num_valid_gt": {CLASS: {DIFFICULTY: count}}}; AP in percent, always a float: 0.0
+        where the devkit evaluates nothing (no detection of the class, or AOS without alphas),
+        as the layout promises floats; `evaluated` and `format_table` ("n/a") keep the
+        difference."""
+        ap = {s: {c: {m: {r: {d: (0.0 if v is None else float(v))
+                              for d, v in self.ap[s][c][m][r].items()} for r in ("R11", "R40")}
                       for m in METRICS} for c in self.classes} for s in SETS}
         return {"ap": ap, "num_valid_gt": {c: dict(self.num_valid_gt[c]) for c in self.classes}}
 

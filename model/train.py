@@ -124,9 +124,7 @@ def predict_frames(model: nn.Module, root: Path, frame_ids: list[str], config: C
 def validation_aps(gts, dts, config: Config) -> dict[str, float]:
     """Car AP_BEV and AP_3D (strict thresholds), R11 and R40, easy / moderate / hard."""
     result = evaluate_labels(gts, dts, classes=("Car",)).to_json()["ap"]["strict"]["Car"]
-    # The devkit leaves a class without a single detection unevaluated (None): for a model
-    # being trained that is an AP of 0.
-    return {f"{m}_{r}_{d}": float(result[m][r][d] or 0.0) for m in ("bev", "3d")
+    return {f"{m}_{r}_{d}": float(result[m][r][d]) for m in ("bev", "3d")
             for r in ("R11", "R40") for d in ("easy", "moderate", "hard")}
 
 

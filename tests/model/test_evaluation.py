@@ -337,7 +337,12 @@ def test_json_layout():
     assert set(j["ap"]["loose"]["Car"]["3d"]) == {"R11", "R40"}
     assert set(j["ap"]["loose"]["Car"]["3d"]["R40"]) == {"easy", "moderate", "hard"}
     assert j["ap"]["strict"]["Car"]["3d"]["R40"]["hard"] == pytest.approx(100.0)
-    assert j["ap"]["strict"]["Cyclist"]["3d"]["R40"]["hard"] is None  # no Cyclist detections
+    # No Cyclist detections: the devkit evaluates nothing; the JSON keeps floats (0.0) and the
+    # result remembers that it was not evaluated.
+    assert j["ap"]["strict"]["Cyclist"]["3d"]["R40"]["hard"] == 0.0
+    assert r.ap["strict"]["Cyclist"]["3d"]["R40"]["hard"] is None
+    assert all(isinstance(v, float) for s in j["ap"].values() for c in s.values()
+               for m in c.values() for rr in m.values() for v in rr.values())
     assert j["num_valid_gt"] == {"Car": {"easy": 80, "moderate": 80, "hard": 80},
                                  "Pedestrian": {"easy": 0, "moderate": 0, "hard": 0},
                                  "Cyclist": {"easy": 0, "moderate": 0, "hard": 0}}
