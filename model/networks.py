@@ -14,8 +14,6 @@ from torch import nn
 
 from model.config import Config
 
-NEG = -1e4  # stands in for -inf in the masked max (keeps fp16 and ONNX exports finite)
-
 
 def point_mask(num_points: torch.Tensor, t: int) -> torch.Tensor:
     """num_points (N,) -> (N, T) bool: slot j of voxel i holds a real point."""
@@ -31,23 +29,40 @@ class MaskedLinearBN(nn.Module):
         self.linear = nn.Linear(a, b, bias=False)
         self.bn = nn.BatchNorm1d(b, eps=1e-3, momentum=0.1)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """x (N, T, a), mask (N, T) -> (N, T, b), zero in padded slots."""
-        y = self.linear(x)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor,
+                pooled: torch.Tensor | None = None) -> torch.Tensor:
+        """x (N, T, a) -> (N, T, b). With pooled (N, a2) the input is the concatenation of x
+        (N, T, a - a2) with pooled repeated over the T slots (a VFE's output), applied without
+        ever building it: W [x, pooled] = W_x x + W_p pooled, the second term once per voxel.
+
+        Padded slots hold arbitrary values in eval mode (zero in training): every consumer
+        masks them, and skipping the zeroing saves a pass over (N, T, b)."""
+        if pooled is None:
+            y = self.linear(x)
+        else:
+            k = x.shape[-1]
+            w = self.linear.weight
+            y = x @ w[:, :k].t() + (pooled @ w[:, k:].t())[:, None, :]
         if self.training:
             out = torch.zeros_like(y)
             out[mask] = torch.relu(self.bn(y[mask]))
             return out
-        return torch.relu(self.bn(y.reshape(-1, y.shape[-1])).reshape(y.shape)) * mask[..., None]
+        return torch.relu(self.bn(y.reshape(-1, y.shape[-1])).reshape(y.shape))
 
 
-def masked_max(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """x (N, T, c), mask (N, T) -> (N, c): the max over each voxel's real points."""
-    return x.masked_fill(~mask[..., None], NEG).amax(dim=1)
+def max_over_points(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """x (N, T, c) after a ReLU, mask (N, T) -> (N, c): the max over each voxel's real points.
+
+    x >= 0 and every voxel holds a point, so zeroing the padded slots is enough to keep them
+    out of the max (one multiply, no -inf fill)."""
+    return (x * mask[..., None]).amax(dim=1)
 
 
 class VFE(nn.Module):
-    """VFE(a, b): per-point FC a -> b/2, max over the voxel, concatenated back -> b."""
+    """VFE(a, b): per-point FC a -> b/2, max over the voxel, concatenated back -> b.
+
+    The concatenation is kept implicit: the layer returns (pointwise (N, T, b/2), pooled
+    (N, b/2)), and the next layer's linear takes the pair (see MaskedLinearBN)."""
 
     def __init__(self, a: int, b: int):
         super().__init__()
@@ -55,12 +70,10 @@ class VFE(nn.Module):
             raise ValueError(f"VFE output width must be even, got {b}")
         self.fc = MaskedLinearBN(a, b // 2)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """x (N, T, a), mask (N, T) -> (N, T, b), zero in padded slots."""
-        pointwise = self.fc(x, mask)
-        pooled = masked_max(pointwise, mask)
-        out = torch.cat([pointwise, pooled[:, None, :].expand_as(pointwise)], dim=-1)
-        return out * mask[..., None]
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, pooled: torch.Tensor | None = None):
+        """(x (N, T, .), pooled (N, .) or None), mask (N, T) -> (pointwise, pooled) of width b/2."""
+        pointwise = self.fc(x, mask, pooled)
+        return pointwise, max_over_points(pointwise, mask)
 
 
 class FeatureLearningNetwork(nn.Module):
@@ -76,10 +89,10 @@ class FeatureLearningNetwork(nn.Module):
     def forward(self, voxels: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
         """voxels (N, T, 7) float32, num_points (N,) int -> features (N, C) float32."""
         mask = point_mask(num_points, voxels.shape[1])
-        x = voxels
+        x, pooled = voxels, None
         for vfe in self.vfes:
-            x = vfe(x, mask)
-        return masked_max(self.fc(x, mask), mask)
+            x, pooled = vfe(x, mask, pooled)
+        return max_over_points(self.fc(x, mask, pooled), mask)
 
 
 def scatter_to_bev(features: torch.Tensor, coords: torch.Tensor, batch_size: int,

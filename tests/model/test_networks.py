@@ -39,6 +39,36 @@ def test_fln_invariant_to_point_order_and_padding(train):
     assert torch.allclose(padded, ref, atol=1e-5)
 
 
+def _reference_fln(fln, vox, num):
+    """SPEC's FLN written literally (explicit concatenation, -inf masked max), eval mode, with
+    the weights of `fln`."""
+    mask = (torch.arange(vox.shape[1])[None] < num[:, None])[..., None]
+
+    def fc_bn_relu(m, x):
+        return torch.relu(m.bn(m.linear(x).reshape(-1, m.linear.out_features)).reshape(
+            *x.shape[:2], -1))
+
+    x = vox
+    for vfe in fln.vfes:
+        p = fc_bn_relu(vfe.fc, x)
+        pooled = p.masked_fill(~mask, float("-inf")).amax(1, keepdim=True)
+        x = torch.cat([p, pooled.expand_as(p)], dim=-1)
+    return fc_bn_relu(fln.fc, x).masked_fill(~mask, float("-inf")).amax(1)
+
+
+def test_fln_is_the_spec_vfe_stack():
+    cfg = get_config("fast")
+    torch.manual_seed(3)
+    fln = FeatureLearningNetwork(cfg)
+    vox, num, _ = _voxels(n=40, t=cfg.max_points_per_voxel, seed=4)
+    fln.train()
+    with torch.no_grad():
+        fln(vox, num)  # move the BN statistics off their defaults
+    fln.eval()
+    with torch.no_grad():
+        assert torch.allclose(fln(vox, num), _reference_fln(fln, vox, num), atol=1e-5)
+
+
 def test_fln_gradients_flow_only_from_real_points():
     cfg = get_config("fast")
     fln = FeatureLearningNetwork(cfg).train()
