@@ -1,0 +1,83 @@
+"""The exported graphs compute what the PyTorch model computes (onnxruntime CPU EP)."""
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from export.onnx_export import OPSET, export_graphs
+from model import kitti
+from model.config import get_config
+from model.networks import Yolo3D
+from model.voxelize import voxelize
+from tests.conftest import SAMPLE_IDS
+
+
+def _torch_head(model, v):
+    coords = np.c_[np.zeros(len(v.coords), np.int64), v.coords.astype(np.int64)]
+    with torch.no_grad():
+        return model(torch.from_numpy(v.voxels), torch.from_numpy(v.num_points.astype(np.int64)),
+                     torch.from_numpy(coords), 1).numpy()
+
+
+@pytest.fixture(scope="module")
+def exported(kitti_root, tmp_path_factory):
+    cfg = get_config("fast")
+    torch.manual_seed(0)
+    model = Yolo3D(cfg).train()
+    clouds = [kitti.read_velodyne(kitti.FramePaths(kitti_root, f).velodyne) for f in SAMPLE_IDS]
+    for pts in clouds:  # train-mode passes move BatchNorm's statistics off their defaults
+        _torch_head(model, voxelize(pts, cfg))
+    model.eval()
+    vfe, net = export_graphs(model, tmp_path_factory.mktemp("bundle"))
+    sessions = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (vfe, net)]
+    return model, cfg, clouds, (vfe, net), sessions
+
+
+def _ort_head(sessions, v):
+    features = sessions[0].run(None, {"voxels": v.voxels, "num_points": v.num_points})[0]
+    return sessions[1].run(None, {"features": features, "coords": v.coords})[0]
+
+
+def test_graphs_are_plain_onnx(exported):
+    *_, paths, _ = exported
+    for p in paths:
+        m = onnx.load(str(p))
+        onnx.checker.check_model(m, full_check=True)
+        assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) >= OPSET
+        assert all(node.domain in ("", "ai.onnx") for node in m.graph.node)  # no custom ops
+    # The zero grid is built at run time, not stored: the fast graph stays about 1.3 MB.
+    assert paths[1].stat().st_size < 3_000_000
+    ops = {n.op_type for n in onnx.load(str(paths[1])).graph.node}
+    assert {"ConstantOfShape", "ScatterND"} <= ops
+
+
+def test_head_parity_on_real_frames(exported):
+    model, cfg, clouds, _, sessions = exported
+    for pts in clouds:
+        v = voxelize(pts, cfg)
+        ref, out = _torch_head(model, v), _ort_head(sessions, v)
+        assert out.shape == ref.shape == (1, cfg.head_channels, *cfg.output_grid)
+        assert np.linalg.norm(out - ref) / np.linalg.norm(ref) <= 1e-4
+
+
+@pytest.mark.parametrize("n", [0, 1, "cap"])
+def test_edge_sizes(exported, n):
+    model, cfg, clouds, _, sessions = exported
+    v = voxelize(clouds[1], cfg)
+    if n == "cap":
+        # A cloud dense enough to fill every voxel slot the config allows.
+        rng = np.random.default_rng(0)
+        pts = np.c_[rng.uniform([0, -40, -3], [70.4, 40, 1], (400_000, 3)),
+                    rng.uniform(0, 1, 400_000)].astype(np.float32)
+        v = voxelize(pts, cfg)
+        assert len(v.coords) == cfg.max_voxels
+    else:
+        v = type(v)(v.voxels[:n], v.num_points[:n], v.coords[:n], v.points_received,
+                    v.points_nonfinite, v.points_in_range, v.voxels_before_cap)
+    out = _ort_head(sessions, v)
+    ref = _torch_head(model, v)
+    assert out.shape == (1, cfg.head_channels, *cfg.output_grid) and np.isfinite(out).all()
+    assert np.allclose(out, ref, rtol=1e-4, atol=1e-4)
