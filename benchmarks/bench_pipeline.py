@@ -2,11 +2,9 @@
 
     .venv/bin/python benchmarks/bench_pipeline.py [--preset fast] [--checkpoint C] [--runs 20]
 
-points (real KITTI frames) -> voxelize (NumPy) -> VFE (onnxruntime) -> scatter into a reused
-BEV buffer (NumPy, clearing only the cells the last frame wrote) -> 3DNet (onnxruntime) ->
-decode + score threshold + rotated NMS (NumPy): the steps the service runs, timed one by one
-in the same loop, median ms per frame. The in-graph scatter and the bundle are the export
-issue's; this measures what the preset costs.
+points (real KITTI frames) -> voxelize (NumPy) -> vfe.onnx -> 3dnet.onnx (the BEV scatter runs
+inside it) -> decode + score threshold + rotated NMS (NumPy): the steps the service runs, with
+the graphs `export.onnx_export` writes, timed one by one in the same loop, median ms per frame.
 
 `--time DIR --openvino-bf16`, run from an environment holding onnxruntime-openvino (without
 torch), times the graphs a previous run left in DIR (`--keep DIR`) with the OpenVINO EP in bf16.
@@ -32,26 +30,15 @@ SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "kitti_samples"
 
 
 def export(config: Config, folder: Path, checkpoint: str | None) -> None:
-    import torch
-
+    from export.onnx_export import export_graphs
     from model.networks import Yolo3D
 
-    model = Yolo3D(config).eval()
+    model = Yolo3D(config)
     if checkpoint:
         from model.train import model_from_checkpoint
 
         model, config, _ = model_from_checkpoint(Path(checkpoint))
-    t = config.max_points_per_voxel
-    vox = torch.zeros(100, t, 7)
-    num = torch.full((100,), t, dtype=torch.int64)
-    torch.onnx.export(model.fln, (vox, num), folder / "vfe.onnx", opset_version=17,
-                      input_names=["voxels", "num_points"], output_names=["features"],
-                      dynamic_axes={"voxels": {0: "N"}, "num_points": {0: "N"}, "features": {0: "N"}},
-                      dynamo=False)
-    w, h, _ = config.grid_size
-    grid = torch.zeros(1, config.bev_channels, h, w)
-    torch.onnx.export(model.net, (grid,), folder / "3dnet.onnx", opset_version=17,
-                      input_names=["grid"], output_names=["head"], dynamo=False)
+    export_graphs(model.eval(), folder)
     (folder / "config.json").write_text(json.dumps(config.to_dict()))
 
 
@@ -71,36 +58,24 @@ def run(folder: Path, runs: int, openvino_bf16: bool) -> None:
     vfe = session(folder / "vfe.onnx", openvino_bf16)
     net = session(folder / "3dnet.onnx", openvino_bf16)
     anchors = make_anchors(config)
-    w, h, d = config.grid_size
-    c = config.fln_out
-    buffer = np.zeros((1, c * d, h, w), dtype=np.float32)
-    last = (np.zeros((0, c), np.int64),) * 3
     frames = [kitti.read_velodyne(SAMPLES / "training" / "velodyne" / f"{i:06d}.bin") for i in range(3)]
-    stages = ("voxelize", "vfe", "scatter", "3dnet", "decode+nms", "total")
+    stages = ("voxelize", "vfe", "3dnet", "decode+nms", "total")
     times = {s: [] for s in stages}
-    chan = np.arange(c)[None, :] * d
     for r in range(runs + 1):
         for points in frames:
             t0 = time.perf_counter()
             v = voxelize(points, config)
             t1 = time.perf_counter()
-            feats = vfe.run(None, {"voxels": v.voxels, "num_points": v.num_points.astype(np.int64)})[0]
+            feats = vfe.run(None, {"voxels": v.voxels, "num_points": v.num_points})[0]
             t2 = time.perf_counter()
-            buffer[0, last[0], last[1], last[2]] = 0.0  # only what the last frame wrote
-            ch = chan + v.coords[:, 0:1].astype(np.int64)
-            yi = np.broadcast_to(v.coords[:, 1:2], ch.shape)
-            xi = np.broadcast_to(v.coords[:, 2:3], ch.shape)
-            buffer[0, ch, yi, xi] = feats
-            last = (ch, yi, xi)
+            head = net.run(None, {"features": feats, "coords": v.coords})[0]
             t3 = time.perf_counter()
-            head = net.run(None, {"grid": buffer})[0]
-            t4 = time.perf_counter()
             boxes, obj, probs = decode_head(head[0], anchors, config)
             select_detections(boxes, obj, probs, config.score_threshold, config.nms_iou)
-            t5 = time.perf_counter()
+            t4 = time.perf_counter()
             if r == 0:
                 continue  # warm-up round
-            for s, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t5 - t0)):
+            for s, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
                 times[s].append(dt * 1e3)
     provider = net.get_providers()[0] + (" bf16" if openvino_bf16 else " fp32")
     print(f"preset {config.preset}, {provider}, onnxruntime {ort.__version__}, load average "
