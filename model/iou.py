@@ -147,6 +147,14 @@ def _polygon_area(poly: np.ndarray, count: np.ndarray) -> np.ndarray:
     return np.abs(cross.sum(axis=1)) / 2
 
 
+def within_reach(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotated rectangles a (..., 5), b (..., 5) broadcast -> (...) bool: their circumscribed
+    circles overlap. Rectangles out of reach cannot intersect, so callers test only the rest."""
+    ra = np.hypot(a[..., 2], a[..., 3]) / 2
+    rb = np.hypot(b[..., 2], b[..., 3]) / 2
+    return np.hypot(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]) < ra + rb
+
+
 def rect_intersection_area_pairs(a, b) -> np.ndarray:
     """Element-wise exact intersection area of rotated rectangles. a, b: (P, 5) -> (P,)."""
     a, b = _as_boxes(a, 5, "a"), _as_boxes(b, 5, "b")
@@ -154,9 +162,7 @@ def rect_intersection_area_pairs(a, b) -> np.ndarray:
         raise ValueError(f"pairs need as many boxes in a as in b, got {len(a)} and {len(b)}")
     out = np.zeros(len(a))
     # Rectangles whose circumscribed circles are apart cannot overlap: skip their clipping.
-    ra = np.hypot(a[:, 2], a[:, 3]) / 2
-    rb = np.hypot(b[:, 2], b[:, 3]) / 2
-    near = np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]) < ra + rb
+    near = within_reach(a, b)
     near &= (a[:, 2] != 0) & (a[:, 3] != 0) & (b[:, 2] != 0) & (b[:, 3] != 0)
     idx = np.flatnonzero(near)
     if idx.size == 0:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.iou import lidar_to_bev, rect_iou_pairs
+from model.iou import lidar_to_bev, rect_iou_pairs, within_reach
 
 # Candidates per class kept for NMS, by score. Bounds the pairwise work (and memory) when a low
 # threshold (evaluation uses 0.05) lets thousands of anchors through.
@@ -43,15 +43,12 @@ def rotated_nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> 
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     order = np.argsort(-scores, kind="stable")
-    b = boxes[order]
-    radius = np.hypot(b[:, 3], b[:, 4]) / 2
-    dx = b[:, None, 0] - b[None, :, 0]
-    dy = b[:, None, 1] - b[None, :, 1]
-    near = np.hypot(dx, dy) < radius[:, None] + radius[None, :]
+    bev = lidar_to_bev(boxes[order])
+    near = within_reach(bev[:, None], bev[None, :])
     i, j = np.nonzero(np.triu(near, k=1))  # i ranks above j
     overlaps = np.zeros(len(i))
     if len(i):
-        overlaps = rect_iou_pairs(lidar_to_bev(b[i]), lidar_to_bev(b[j]))
+        overlaps = rect_iou_pairs(bev[i], bev[j])
     hit = overlaps > iou_threshold
     i, j = i[hit], j[hit]
     # Walk down the ranking: a box survives unless a surviving box above it overlaps it.

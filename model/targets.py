@@ -20,7 +20,7 @@ import numpy as np
 
 from model.coding import anchor_classes, anchor_cell_size, encode
 from model.config import Config
-from model.iou import bev_iou_lidar, lidar_to_bev, rect_iou_pairs
+from model.iou import bev_iou_lidar, lidar_to_bev, rect_iou_pairs, within_reach
 
 
 @dataclass
@@ -102,10 +102,8 @@ def ignore_mask(pred_boxes: np.ndarray, boxes: np.ndarray, threshold: float) -> 
     if len(boxes) == 0 or len(pred_boxes) == 0:
         return out
     finite = np.isfinite(pred_boxes).all(axis=1)
-    r_pred = np.hypot(pred_boxes[:, 3], pred_boxes[:, 4]) / 2
-    r_box = np.hypot(boxes[:, 3], boxes[:, 4]) / 2
-    dist = np.hypot(pred_boxes[:, None, 0] - boxes[None, :, 0], pred_boxes[:, None, 1] - boxes[None, :, 1])
-    near = (dist < r_pred[:, None] + r_box[None, :]) & finite[:, None]
+    near = within_reach(lidar_to_bev(pred_boxes)[:, None], lidar_to_bev(boxes)[None, :])
+    near &= finite[:, None]
     candidates = np.flatnonzero(near.any(axis=1))
     if len(candidates):
         iou = bev_iou_lidar(pred_boxes[candidates], boxes)
