@@ -44,9 +44,9 @@ def small_config(epochs: int, lr: float = 5e-3, augment: bool = False):
 
 def test_it_learns_to_detect_the_cars_it_saw(tiny_data, tmp_path):
     row = train(small_config(epochs=100), RunOptions(data=tiny_data, out=tmp_path, progress=False))
-    # R40 with n valid ground truths tops out at about n / 40 (the devkit's threshold sampling):
-    # these frames hold 21 moderate cars, so 52.5 is perfect. An untrained or broken model
-    # scores 0; a target or loss bug cannot get near 35.
+    # R40 with n counting ground truths tops out at (n - 1) / 40 (the devkit keeps one precision
+    # sample per true positive): these frames hold 22 moderate cars, so 52.5 is perfect. An
+    # untrained or broken model scores 0; a target or loss bug cannot get near 35.
     assert row["bev_R40_moderate"] >= 35.0, row
     assert row["total"] < 3.0
     history = list(csv.DictReader(open(tmp_path / "metrics.csv")))
