@@ -29,13 +29,16 @@ NEIGHBOURS = {"Van": "Car", "Person_sitting": "Pedestrian"}
 @dataclass
 class Frame:
     """One frame ready for training: points (N, 4) float32; boxes (M, 7) LiDAR boxes of the
-    config's classes with classes (M,) int; ignore (I, 7) boxes to ignore."""
+    config's classes with classes (M,) int; ignore (I, 7) boxes to ignore; the frame's calib
+    and its label file as read (DontCare included), for evaluation."""
 
     frame_id: str
     points: np.ndarray
     boxes: np.ndarray
     classes: np.ndarray
     ignore: np.ndarray
+    calib: kitti.Calib
+    labels: kitti.Labels
 
 
 def load_frame(root: Path, frame_id: str, config: Config) -> Frame:
@@ -44,10 +47,10 @@ def load_frame(root: Path, frame_id: str, config: Config) -> Frame:
     paths = kitti.FramePaths(Path(root), frame_id)
     points = kitti.read_velodyne(paths.velodyne)
     calib = kitti.read_calib(paths.calib)
-    labels = kitti.read_labels(paths.label) if paths.label.exists() else kitti.Labels()
+    all_labels = kitti.read_labels(paths.label) if paths.label.exists() else kitti.Labels()
     if config.train.crop_to_fov:
         points = points[geometry.in_camera_fov(points, calib, paths.image_size())]
-    labels = labels[labels.type != "DontCare"]
+    labels = all_labels[all_labels.type != "DontCare"]
     boxes = geometry.camera_to_lidar_boxes(labels.location, labels.dimensions, labels.rotation_y,
                                            calib)
     names = [str(t) for t in labels.type]
@@ -60,7 +63,13 @@ def load_frame(root: Path, frame_id: str, config: Config) -> Frame:
     keep = learn & has_points
     ignore = neighbour | (learn & ~has_points)
     classes = np.array([config.classes.index(n) for n, k in zip(names, keep) if k], dtype=np.int64)
-    return Frame(frame_id, points, boxes[keep], classes, boxes[ignore])
+    return Frame(frame_id, points, boxes[keep], classes, boxes[ignore], calib, all_labels)
+
+
+def with_batch_index(coords: np.ndarray, b: int) -> np.ndarray:
+    """Voxel coords (V, 3) z, y, x -> (V, 4) int64 batch index b, z, y, x."""
+    return np.concatenate([np.full((len(coords), 1), b, dtype=np.int64),
+                           coords.astype(np.int64)], axis=1)
 
 
 class KittiDataset(torch.utils.data.Dataset):
@@ -110,8 +119,7 @@ class KittiDataset(torch.utils.data.Dataset):
 def collate(items: list[dict]) -> dict:
     """A batch: voxels of all frames concatenated with coords (V, 4) = batch index, z, y, x;
     targets stacked (B, H, W, A, ...); boxes kept as per-frame lists."""
-    coords = [np.concatenate([np.full((len(it["coords"]), 1), b, dtype=np.int64),
-                              it["coords"].astype(np.int64)], axis=1) for b, it in enumerate(items)]
+    coords = [with_batch_index(it["coords"], b) for b, it in enumerate(items)]
     return {
         "frame_id": [it["frame_id"] for it in items],
         "voxels": torch.from_numpy(np.concatenate([it["voxels"] for it in items])),

@@ -84,7 +84,6 @@ class FeatureLearningNetwork(nn.Module):
         widths = (config.point_features, *config.vfe_widths)
         self.vfes = nn.ModuleList(VFE(a, b) for a, b in zip(widths[:-1], widths[1:]))
         self.fc = MaskedLinearBN(widths[-1], config.fln_out)
-        self.t = config.max_points_per_voxel
 
     def forward(self, voxels: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
         """voxels (N, T, 7) float32, num_points (N,) int -> features (N, C) float32."""

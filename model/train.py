@@ -29,7 +29,7 @@ from torch import nn
 from model import geometry, kitti
 from model.coding import decode_head, make_anchors
 from model.config import Config
-from model.dataset import KittiDataset, collate, load_frame
+from model.dataset import KittiDataset, collate, load_frame, with_batch_index
 from model.evaluation import evaluate_labels
 from model.loss import yolo_loss
 from model.networks import Yolo3D
@@ -93,7 +93,7 @@ def predict_points(model: nn.Module, points: np.ndarray, anchors: np.ndarray, co
                    device: torch.device, score_threshold: float):
     """points (N, 4) -> nms.Detections, with the PyTorch model (eval mode)."""
     vox = voxelize(points, config)
-    coords = np.concatenate([np.zeros((len(vox.coords), 1), np.int64), vox.coords.astype(np.int64)], 1)
+    coords = with_batch_index(vox.coords, 0)
     head = model(torch.from_numpy(vox.voxels).to(device),
                  torch.from_numpy(vox.num_points.astype(np.int64)).to(device),
                  torch.from_numpy(coords).to(device), 1)
@@ -113,11 +113,10 @@ def predict_frames(model: nn.Module, root: Path, frame_ids: list[str], config: C
         paths = kitti.FramePaths(Path(root), fid)
         frame = load_frame(root, fid, config)
         det = predict_points(model, frame.points, anchors, config, device, score_threshold)
-        calib = kitti.read_calib(paths.calib)
         names = np.array([config.classes[c] for c in det.classes], dtype=object)
-        dts.append(geometry.lidar_boxes_to_labels(det.boxes, names, det.scores, calib,
+        dts.append(geometry.lidar_boxes_to_labels(det.boxes, names, det.scores, frame.calib,
                                                   paths.image_size()))
-        gts.append(kitti.read_labels(paths.label) if paths.label.exists() else kitti.Labels())
+        gts.append(frame.labels)
     return gts, dts
 
 

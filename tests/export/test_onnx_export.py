@@ -10,13 +10,14 @@ import torch
 from export.onnx_export import OPSET, export_graphs
 from model import kitti
 from model.config import get_config
+from model.dataset import with_batch_index
 from model.networks import Yolo3D
 from model.voxelize import voxelize
 from tests.conftest import SAMPLE_IDS
 
 
 def _torch_head(model, v):
-    coords = np.c_[np.zeros(len(v.coords), np.int64), v.coords.astype(np.int64)]
+    coords = with_batch_index(v.coords, 0)
     with torch.no_grad():
         return model(torch.from_numpy(v.voxels), torch.from_numpy(v.num_points.astype(np.int64)),
                      torch.from_numpy(coords), 1).numpy()
