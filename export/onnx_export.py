@@ -100,6 +100,13 @@ def export_3dnet(model: Yolo3D, path: Path) -> None:
     front = _scatter_front(cfg)
     front.ir_version = net.ir_version
     merged = onnx.compose.merge_models(front, net, io_map=[("grid", "grid")])
+    # merge_models lists the default domain once per input model; tools that look for exactly
+    # one (onnxruntime's quantiser) refuse a model that names it twice.
+    opsets = {o.domain: max(o.version, 0) for o in merged.opset_import}
+    for o in merged.opset_import:
+        opsets[o.domain] = max(opsets[o.domain], o.version)
+    del merged.opset_import[:]
+    merged.opset_import.extend(helper.make_opsetid(d, v) for d, v in opsets.items())
     onnx.save(merged, str(path))
 
 

@@ -92,9 +92,14 @@ _CALIB_SHAPES = {"R0_rect": (3, 3)}
 
 
 def read_calib(path: str | Path) -> Calib:
-    path = Path(path)
+    return parse_calib(Path(path).read_text(), str(path))
+
+
+def parse_calib(text: str, source: str = "<calib>") -> Calib:
+    """The text of a KITTI calib file -> Calib; KittiFormatError naming `source` if malformed."""
+    path = source
     values: dict[str, np.ndarray] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")

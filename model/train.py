@@ -26,14 +26,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from model import geometry, kitti
 from model.coding import decode_head, make_anchors
 from model.config import Config
-from model.dataset import KittiDataset, collate, load_frame, with_batch_index
+from model.dataset import KittiDataset, collate, with_batch_index
 from model.evaluation import evaluate_labels
 from model.loss import yolo_loss
 from model.networks import Yolo3D
 from model.nms import select_detections
+from model.results import predict_split, split_frame_ids, write_results
 from model.targets import ignore_mask
 from model.voxelize import voxelize
 
@@ -49,6 +49,7 @@ class RunOptions:
 
     data: Path
     out: Path
+    val_data: Path | None = None  # validate on this root's val split instead of data's
     resume: bool = False
     device: str | None = None  # default: cuda when available, else cpu
     max_train_frames: int | None = None
@@ -67,13 +68,6 @@ def lr_at(step: int, total: int, config: Config) -> float:
         return t.lr * (0.1 + 0.9 * step / warm)
     progress = min(1.0, (step - warm) / max(1, total - warm))
     return t.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress)))
-
-
-def split_ids(root: Path, name: str) -> list[str]:
-    path = Path(root) / "ImageSets" / f"{name}.txt"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: a KITTI-layout root needs ImageSets/{name}.txt")
-    return kitti.read_image_set(path)
 
 
 def batch_ignore(head: torch.Tensor, batch: dict, anchors: np.ndarray, config: Config) -> torch.Tensor:
@@ -103,21 +97,13 @@ def predict_points(model: nn.Module, points: np.ndarray, anchors: np.ndarray, co
 
 def predict_frames(model: nn.Module, root: Path, frame_ids: list[str], config: Config,
                    device: torch.device, score_threshold: float, progress: bool = False):
-    """Run the model over frames -> (ground-truth Labels list, result Labels list)."""
-    from tqdm import tqdm
-
+    """Run the model over frames -> (ground-truth Labels list, result Labels list). The points
+    are cropped to the camera's view as in training (config.train.crop_to_fov)."""
     model.eval()
     anchors = make_anchors(config)
-    gts, dts = [], []
-    for fid in tqdm(frame_ids, desc="predict", disable=not progress, leave=False):
-        paths = kitti.FramePaths(Path(root), fid)
-        frame = load_frame(root, fid, config)
-        det = predict_points(model, frame.points, anchors, config, device, score_threshold)
-        names = np.array([config.classes[c] for c in det.classes], dtype=object)
-        dts.append(geometry.lidar_boxes_to_labels(det.boxes, names, det.scores, frame.calib,
-                                                  paths.image_size()))
-        gts.append(frame.labels)
-    return gts, dts
+    return predict_split(
+        lambda points: predict_points(model, points, anchors, config, device, score_threshold),
+        Path(root), frame_ids, config, crop_to_fov=config.train.crop_to_fov, progress=progress)
 
 
 def validation_aps(gts, dts, config: Config) -> dict[str, float]:
@@ -230,8 +216,9 @@ def train(config: Config, opts: RunOptions) -> dict:
         start_epoch, step, best, history = state["epoch"], state["step"], state["best"], state["history"]
 
     torch.manual_seed(config.seed)
-    train_ids = split_ids(opts.data, "train")[: opts.max_train_frames]
-    val_ids = split_ids(opts.data, "val")[: opts.max_val_frames]
+    train_ids = split_frame_ids(opts.data, "train")[: opts.max_train_frames]
+    val_root = Path(opts.val_data or opts.data)
+    val_ids = split_frame_ids(val_root, "val")[: opts.max_val_frames]
     dataset = KittiDataset(opts.data, train_ids, config, train=True)
     model = Yolo3D(config).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.train.lr,
@@ -315,7 +302,7 @@ def train(config: Config, opts: RunOptions) -> dict:
             validate_now = val_ids and ((epoch + 1) % config.train.val_every == 0
                                         or epoch + 1 == config.train.epochs)
             if validate_now:
-                gts, dts = predict_frames(model, opts.data, val_ids, config, device,
+                gts, dts = predict_frames(model, val_root, val_ids, config, device,
                                           config.eval_score_threshold, progress=opts.progress)
                 row.update(validation_aps(gts, dts, config))
             history.append(row)
@@ -372,14 +359,11 @@ def _append_csv(path: Path, row: dict) -> None:
 def predict_to_dir(checkpoint: Path, data: Path, split: str, out: Path,
                    score_threshold: float | None = None, device: str | None = None,
                    progress: bool = True) -> int:
-    """Write KITTI result files for a split; returns the number of frames written."""
+    """Write KITTI result files for a split with a checkpoint; returns the number of frames."""
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model, config, _ = model_from_checkpoint(checkpoint, dev)
-    ids = split_ids(data, split)
+    ids = split_frame_ids(data, split)
     thr = config.eval_score_threshold if score_threshold is None else score_threshold
     _, dts = predict_frames(model, data, ids, config, dev, thr, progress=progress)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for fid, labels in zip(ids, dts):
-        kitti.write_labels(out / f"{fid}.txt", labels)
+    write_results(out, ids, dts)
     return len(ids)

@@ -18,3 +18,12 @@ def kitti_root() -> Path:
             "folder beside the checkout); the tests use them as real data"
         )
     return KITTI_SAMPLES
+
+
+@pytest.fixture(scope="session")
+def server_url() -> str:
+    """Base URL of one real `yolo3d serve` (the shipped bundle, CPU EP) for the whole session."""
+    from tests.serving import serve
+
+    with serve(env={"YOLO3D_PROVIDER": "cpu"}) as url:
+        yield url

@@ -88,6 +88,7 @@ def _train(args: argparse.Namespace) -> int:
 
     config, overrides = _train_config(args)
     opts = RunOptions(data=Path(args.data), out=Path(args.out), resume=args.resume,
+                      val_data=Path(args.val_data) if args.val_data else None,
                       device=args.device, max_train_frames=args.max_train_frames,
                       max_val_frames=args.max_val_frames, steps_per_epoch=args.steps_per_epoch,
                       stop_after=args.stop_after_epochs,
@@ -97,11 +98,74 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _predict(args: argparse.Namespace) -> int:
-    from model.train import predict_to_dir
+    from model.results import predict_split, split_frame_ids, write_results
 
-    n = predict_to_dir(Path(args.checkpoint), Path(args.data), args.split, Path(args.out),
-                       score_threshold=args.score_threshold, device=args.device)
+    ids = split_frame_ids(Path(args.data), args.split)
+    if args.checkpoint:  # the PyTorch model, as training validates it
+        from model.train import predict_to_dir
+
+        n = predict_to_dir(Path(args.checkpoint), Path(args.data), args.split, Path(args.out),
+                           score_threshold=args.score_threshold, device=args.device)
+    else:  # the bundle, through the very pipeline the server runs
+        from server.pipeline import Pipeline
+
+        pipeline = Pipeline(args.model, provider=args.provider, precision=args.precision)
+        thr = (pipeline.config.eval_score_threshold if args.score_threshold is None
+               else args.score_threshold)
+        print(f"model {pipeline.bundle.name} ({pipeline.config.preset}, {pipeline.bundle.hash}) "
+              f"on {pipeline.runtime}", file=sys.stderr)
+        _, dts = predict_split(lambda pts: pipeline.detect(pts, score_threshold=thr).detections,
+                               Path(args.data), ids, pipeline.config, progress=True)
+        write_results(Path(args.out), ids, dts)
+        n = len(ids)
     print(f"wrote {n} result files to {args.out}")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from export.bundle import export_bundle
+
+    precisions = tuple(p.strip() for p in args.precisions.split(","))
+    manifest = export_bundle(Path(args.checkpoint), Path(args.out), name=args.name,
+                             precisions=precisions,
+                             calibration_data=Path(args.calibration_data) if args.calibration_data else None,
+                             progress=True)
+    from server.bundle import load_bundle
+
+    bundle = load_bundle(manifest.parent)  # what the server will check, checked now
+    print(f"bundle {bundle.name}: preset {bundle.preset}, precisions {', '.join(bundle.precisions)}, "
+          f"hash {bundle.hash}")
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import logging
+    import os
+
+    from server.bundle import load_bundle
+    from server.settings import Settings
+
+    given = {k: getattr(args, k) for k in ("model", "host", "port", "workers", "provider",
+                                           "precision", "threads") if getattr(args, k) is not None}
+    settings = Settings(**given)  # the command line over YOLO3D_* variables over defaults
+    # Check the bundle before binding the port: a bad one is one clear line and exit 2.
+    bundle = load_bundle(settings.model)
+    logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s: %(message)s")
+    import uvicorn
+
+    common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
+                  timeout_graceful_shutdown=30, timeout_keep_alive=5)
+    print(f"yolo3d serve: {bundle.name} ({bundle.preset}, {bundle.hash}) on "
+          f"http://{settings.host}:{settings.port}", file=sys.stderr, flush=True)
+    if settings.workers > 1:
+        # Each worker process builds its own app, from the environment.
+        for key, value in given.items():
+            os.environ[f"YOLO3D_{key.upper()}"] = str(value)
+        uvicorn.run("server.app:create_app", factory=True, workers=settings.workers, **common)
+    else:
+        from server.app import create_app
+
+        uvicorn.run(create_app(settings), **common)
     return 0
 
 
@@ -145,6 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train the detector on a KITTI-layout data set")
     p.add_argument("--data", required=True, help="KITTI-layout root with ImageSets/train.txt, val.txt")
     p.add_argument("--out", required=True, help="run folder (checkpoints, metrics, loss curve)")
+    p.add_argument("--val-data", default=None,
+                   help="validate on this KITTI-layout root's ImageSets/val.txt (default: --data's)")
     p.add_argument("--preset", default="fast", help="paper or fast (default fast)")
     p.add_argument("--config", default=None,
                    help="JSON file of config fields overriding the preset (train.* nested under 'train')")
@@ -166,15 +232,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines")
     p.set_defaults(func=_train)
 
-    p = sub.add_parser("predict", help="write KITTI result files for a split with a checkpoint")
-    p.add_argument("--checkpoint", required=True)
+    p = sub.add_parser("predict", help="write KITTI result files for a split (a bundle through the served pipeline, or a checkpoint)")
     p.add_argument("--data", required=True, help="KITTI-layout root")
-    p.add_argument("--split", default="val", help="ImageSets name (default val)")
+    p.add_argument("--split", default="val", help="ImageSets name or a list file (default val)")
     p.add_argument("--out", required=True, help="folder for the result files")
+    p.add_argument("--model", default=None, help="bundle folder (default: the bundle that ships)")
+    p.add_argument("--provider", default="auto", help="auto, cuda, openvino or cpu (bundle only)")
+    p.add_argument("--precision", default="auto", help="auto, fp32, fp16, bf16 or int8 (bundle only)")
+    p.add_argument("--checkpoint", default=None,
+                   help="run this PyTorch checkpoint instead of a bundle (needs torch)")
     p.add_argument("--score-threshold", type=float, default=None,
                    help="default: the config's evaluation threshold (low, to trace the PR curve)")
-    p.add_argument("--device", default=None)
+    p.add_argument("--device", default=None, help="torch device, with --checkpoint")
     p.set_defaults(func=_predict)
+
+    p = sub.add_parser("export", help="export a checkpoint as a model bundle (ONNX graphs + model.json)")
+    p.add_argument("--checkpoint", required=True, help="a checkpoint of `yolo3d train`")
+    p.add_argument("--out", required=True, help="bundle folder to write, e.g. bundles/NAME")
+    p.add_argument("--name", default=None, help="the bundle's name (default: the folder's)")
+    p.add_argument("--precisions", default="fp32,fp16,int8",
+                   help="comma-separated variants among fp32, fp16, int8 (default all three)")
+    p.add_argument("--calibration-data", default=None,
+                   help="KITTI-layout root whose frames calibrate int8 (synthetic frames do)")
+    p.set_defaults(func=_export)
+
+    p = sub.add_parser("serve", help="serve a model bundle over HTTP (FastAPI + onnxruntime)")
+    p.add_argument("--model", default=None,
+                   help="bundle folder (default: $YOLO3D_MODEL, else the bundle that ships)")
+    p.add_argument("--host", default=None, help="default 127.0.0.1 ($YOLO3D_HOST)")
+    p.add_argument("--port", type=int, default=None, help="default 8000 ($YOLO3D_PORT)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes, default 1")
+    p.add_argument("--provider", default=None, help="auto (default), cuda, openvino or cpu")
+    p.add_argument("--precision", default=None, help="auto (default), fp32, fp16, bf16 or int8")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per session")
+    p.set_defaults(func=_serve)
 
     p = sub.add_parser("model-info", help="parameters and multiply-accumulates per layer")
     p.add_argument("--preset", default="fast", help="paper or fast (default fast)")

@@ -1,0 +1,113 @@
+"""A model bundle on disk -> a verified `Bundle`, or a `BundleError` that says what is wrong.
+
+A bundle is the folder `yolo3d export` writes (export/bundle.py): `model.json` and the ONNX
+graphs it lists with their SHA-256. Loading checks everything that can be checked before a
+session is built: the manifest parses and is of our format, its config is a valid `Config`, and
+every graph file is present and has the hash the manifest gives. A bundle that fails any check is
+refused; nothing is half-loaded. Torch-free (NumPy core + the standard library).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from model.config import Config
+
+BUNDLE_FORMAT = "yolo3d-bundle-1"
+MANIFEST = "model.json"
+GRAPHS = ("vfe", "3dnet")
+# The bundle that ships inside the package: what `yolo3d serve` runs without --model.
+DEFAULT_BUNDLE = Path(__file__).resolve().parent / "bundles" / "default"
+
+
+class BundleError(ValueError):
+    """A bundle that cannot be served, with the reason."""
+
+
+def sha256(path: Path) -> str:
+    """Hex SHA-256 of a file, read in 1 MB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """A verified bundle: its folder, manifest (the parsed model.json) and config."""
+
+    path: Path
+    manifest: dict
+    config: Config
+    manifest_sha256: str
+
+    @property
+    def name(self) -> str:
+        return str(self.manifest.get("name", self.path.name))
+
+    @property
+    def preset(self) -> str:
+        return self.config.preset
+
+    @property
+    def hash(self) -> str:
+        """A short id of exactly this bundle: the manifest's hash (it holds every graph's)."""
+        return self.manifest_sha256[:16]
+
+    @property
+    def precisions(self) -> tuple[str, ...]:
+        return tuple(self.manifest["graphs"])
+
+    def graph(self, precision: str, graph: str) -> Path:
+        """Path of `graph` ("vfe" or "3dnet") in the `precision` variant."""
+        try:
+            return self.path / self.manifest["graphs"][precision][graph]["file"]
+        except KeyError:
+            raise BundleError(f"bundle {self.path} has no {precision} {graph} graph; it has "
+                              f"{', '.join(self.precisions)}") from None
+
+
+def load_bundle(path: Path | str | None = None) -> Bundle:
+    """Read and verify the bundle in folder `path` (default: the shipped one)."""
+    path = Path(path) if path is not None else DEFAULT_BUNDLE
+    if not path.is_dir():
+        raise BundleError(f"model bundle {path} is not a folder (expected the folder `yolo3d "
+                          f"export` wrote, holding {MANIFEST})")
+    manifest_path = path / MANIFEST
+    if not manifest_path.is_file():
+        raise BundleError(f"model bundle {path} has no {MANIFEST}")
+    try:
+        raw = manifest_path.read_bytes()
+        manifest = json.loads(raw)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise BundleError(f"{manifest_path} is not readable JSON: {e}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
+        got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise BundleError(f"{manifest_path}: format {got!r}, expected {BUNDLE_FORMAT!r}")
+    try:
+        config = Config.from_dict(manifest["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise BundleError(f"{manifest_path}: the config is not valid: {e}") from None
+    graphs = manifest.get("graphs")
+    if not isinstance(graphs, dict) or "fp32" not in graphs:
+        raise BundleError(f"{manifest_path}: no fp32 graphs listed")
+    for precision, entry in graphs.items():
+        for graph in GRAPHS:
+            try:
+                file, want = entry[graph]["file"], entry[graph]["sha256"]
+            except (KeyError, TypeError):
+                raise BundleError(f"{manifest_path}: the {precision} variant lacks its {graph} "
+                                  "graph or its sha256") from None
+            target = path / file
+            if Path(file).name != file or not target.is_file():
+                raise BundleError(f"model bundle {path}: {precision} {graph} graph {file!r} is "
+                                  "missing")
+            got = sha256(target)
+            if got != want:
+                raise BundleError(f"model bundle {path}: {file} does not match its manifest "
+                                  f"(sha256 {got[:12]}..., manifest says {want[:12]}...): the file "
+                                  "was changed or damaged after export; re-export the bundle")
+    return Bundle(path, manifest, config, hashlib.sha256(raw).hexdigest())

@@ -1,0 +1,197 @@
+"""The served detector, in-process: points -> voxels -> vfe.onnx -> 3dnet.onnx -> boxes.
+
+`Pipeline(bundle)` builds the two onnxruntime sessions once; `pipeline.detect(points)` runs one
+cloud through the NumPy voxelizer, both graphs (the BEV scatter happens inside 3dnet.onnx), the
+NumPy decoding and the rotated NMS, and says how long each stage took. The HTTP service,
+`yolo3d predict` and the benchmarks all call this, so what is evaluated is what is served.
+Torch-free: onnxruntime and the NumPy core only.
+
+Runtimes (`provider`):
+    "cuda"      onnxruntime's CUDA EP; precision fp16 when the bundle has it, else fp32
+    "openvino"  the OpenVINO EP (package onnxruntime-openvino) on the CPU, bf16 by default
+    "cpu"       the default CPU EP, fp32 (or the bundle's int8 graphs)
+    "auto"      the first of those that this onnxruntime build offers
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from model.coding import decode_head, make_anchors
+from model.config import Config
+from model.nms import Detections, select_detections
+from model.voxelize import Voxels, voxelize
+from server.bundle import Bundle, BundleError, load_bundle
+
+PROVIDERS = ("auto", "cuda", "openvino", "cpu")
+PRECISIONS = ("auto", "fp32", "fp16", "bf16", "int8")
+STAGES = ("voxelize", "vfe", "3dnet", "decode_nms")
+_ORT_NAME = {"cuda": "CUDAExecutionProvider", "openvino": "OpenVINOExecutionProvider",
+             "cpu": "CPUExecutionProvider"}
+
+
+class RuntimeUnavailable(ValueError):
+    """The requested execution provider or precision cannot run here."""
+
+
+@dataclass
+class PipelineResult:
+    """One cloud's detections and what it took: voxels holds the point and voxel counts,
+    timings_ms the stages' wall times (voxelize, vfe, 3dnet, decode_nms, total)."""
+
+    detections: Detections
+    voxels: Voxels
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def resolve_runtime(provider: str, precision: str, bundle: Bundle,
+                    available: list[str] | None = None) -> tuple[str, str]:
+    """(provider, precision) as requested -> the concrete pair to run, or RuntimeUnavailable."""
+    import onnxruntime as ort
+
+    if provider not in PROVIDERS:
+        raise ValueError(f"provider must be one of {PROVIDERS}, got {provider!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    available = list(available if available is not None else ort.get_available_providers())
+    if provider == "auto":
+        provider = next(p for p in ("cuda", "openvino", "cpu") if _ORT_NAME[p] in available)
+    elif _ORT_NAME[provider] not in available:
+        raise RuntimeUnavailable(f"{_ORT_NAME[provider]} is not in this onnxruntime build "
+                                 f"(available: {', '.join(available)})")
+    if precision == "auto":
+        precision = {"cuda": "fp16" if "fp16" in bundle.precisions else "fp32",
+                     "openvino": "bf16", "cpu": "fp32"}[provider]
+    if precision == "bf16" and provider != "openvino":
+        raise RuntimeUnavailable("bf16 runs on the OpenVINO EP only (install onnxruntime-openvino)")
+    if precision in ("fp16", "int8") and precision not in bundle.precisions:
+        raise RuntimeUnavailable(f"bundle {bundle.name} has no {precision} graphs "
+                                 f"(it has {', '.join(bundle.precisions)})")
+    return provider, precision
+
+
+def _session(path, provider: str, precision: str, threads: int | None):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.log_severity_level = 3  # onnxruntime's own warnings would go to stderr for every session
+    if threads:
+        so.intra_op_num_threads = threads
+    if provider == "openvino":
+        options = {"device_type": "CPU"}
+        if precision == "bf16":
+            options["load_config"] = json.dumps({"CPU": {"INFERENCE_PRECISION_HINT": "bf16"}})
+        if threads:
+            options["num_of_threads"] = str(threads)
+        providers = [("OpenVINOExecutionProvider", options), "CPUExecutionProvider"]
+    elif provider == "cuda":
+        providers = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    else:
+        providers = ["CPUExecutionProvider"]
+    try:
+        sess = ort.InferenceSession(str(path), so, providers=providers)
+    except Exception as e:  # onnxruntime raises its own types for a malformed graph
+        raise BundleError(f"{path} could not be loaded by onnxruntime: {e}") from None
+    # A provider that rejects an option or a graph silently falls back to the CPU EP.
+    if sess.get_providers()[0] != _ORT_NAME[provider]:
+        raise RuntimeUnavailable(f"{_ORT_NAME[provider]} did not take {path.name} (onnxruntime "
+                                 f"fell back to {sess.get_providers()[0]})")
+    return sess
+
+
+class Pipeline:
+    """The two graphs of a bundle on one runtime, plus the NumPy steps around them."""
+
+    def __init__(self, bundle: Bundle | str | os.PathLike | None = None, provider: str = "auto",
+                 precision: str = "auto", threads: int | None = None):
+        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
+        self.config: Config = self.bundle.config
+        self.provider, self.precision = resolve_runtime(provider, precision, self.bundle)
+        graph_precision = "fp32" if self.precision == "bf16" else self.precision
+        self.graph_files = {g: self.bundle.graph(graph_precision, g) for g in ("vfe", "3dnet")}
+        self._vfe = _session(self.graph_files["vfe"], self.provider, self.precision, threads)
+        self._net = _session(self.graph_files["3dnet"], self.provider, self.precision, threads)
+        self._check_metadata()
+        self.anchors = make_anchors(self.config)
+
+    def _check_metadata(self) -> None:
+        """The config inside each graph must be the manifest's: a graph from another export
+        copied into the folder (with a fixed-up hash) is still refused."""
+        want = self.bundle.manifest["config"]
+        for graph, sess in (("vfe", self._vfe), ("3dnet", self._net)):
+            meta = sess.get_modelmeta().custom_metadata_map
+            try:
+                got = json.loads(meta["yolo3d.config"])
+            except (KeyError, json.JSONDecodeError):
+                raise BundleError(f"{self.graph_files[graph]} carries no yolo3d config in its "
+                                  "metadata: not a graph yolo3d export wrote") from None
+            if got != json.loads(json.dumps(want)):
+                raise BundleError(f"{self.graph_files[graph]} was exported with another config "
+                                  "than the manifest's")
+
+    @property
+    def runtime(self) -> str:
+        """E.g. 'OpenVINOExecutionProvider bf16'."""
+        return f"{_ORT_NAME[self.provider]} {self.precision}"
+
+    def detect(self, points: np.ndarray, score_threshold: float | None = None,
+               nms_iou: float | None = None, classes: tuple[str, ...] | None = None,
+               max_detections: int | None = None) -> PipelineResult:
+        """points (N, >=4) float32 LiDAR frame (x, y, z, reflectance 0..1; extra columns and
+        rows with NaN/Inf are dropped and counted) -> PipelineResult. Thresholds default to the
+        bundle's config; `classes` restricts the output to those class names."""
+        cfg = self.config
+        score_threshold = cfg.score_threshold if score_threshold is None else float(score_threshold)
+        nms_iou = cfg.nms_iou if nms_iou is None else float(nms_iou)
+        if not 0.0 <= score_threshold <= 1.0:
+            raise ValueError(f"score_threshold must be in [0, 1], got {score_threshold}")
+        if not 0.0 < nms_iou <= 1.0:
+            raise ValueError(f"nms_iou must be in (0, 1], got {nms_iou}")
+        if max_detections is not None and max_detections < 1:
+            raise ValueError(f"max_detections must be >= 1, got {max_detections}")
+        class_idx = None
+        if classes is not None:
+            unknown = [c for c in classes if c not in cfg.classes]
+            if unknown:
+                raise ValueError(f"unknown classes {unknown}; this model detects {list(cfg.classes)}")
+            class_idx = np.array([cfg.classes.index(c) for c in classes], dtype=np.int64)
+
+        t0 = time.perf_counter()
+        vox = voxelize(points, cfg)
+        t1 = time.perf_counter()
+        if len(vox.coords) == 0:  # nothing in range: no boxes, by definition, and no graph run
+            empty = Detections(np.zeros((0, 7)), np.zeros(0), np.zeros(0, dtype=np.int64))
+            ms = {"voxelize": (t1 - t0) * 1e3, "vfe": 0.0, "3dnet": 0.0, "decode_nms": 0.0}
+            return PipelineResult(empty, vox, {**ms, "total": sum(ms.values())})
+        features = self._vfe.run(None, {"voxels": vox.voxels, "num_points": vox.num_points})[0]
+        t2 = time.perf_counter()
+        head = self._net.run(None, {"features": features, "coords": vox.coords})[0]
+        t3 = time.perf_counter()
+        boxes, objectness, probs = decode_head(head[0], self.anchors, cfg)
+        det = select_detections(boxes, objectness, probs, score_threshold, nms_iou,
+                                max_detections=max_detections, classes=class_idx)
+        t4 = time.perf_counter()
+        ms = dict(zip(STAGES, np.diff([t0, t1, t2, t3, t4]) * 1e3))
+        return PipelineResult(det, vox, {**{k: float(v) for k, v in ms.items()},
+                                         "total": (t4 - t0) * 1e3})
+
+    def head(self, points: np.ndarray) -> np.ndarray:
+        """The raw head output (1, A*(8+K), H', W') of one cloud, for parity checks."""
+        vox = voxelize(points, self.config)
+        features = self._vfe.run(None, {"voxels": vox.voxels, "num_points": vox.num_points})[0]
+        return self._net.run(None, {"features": features, "coords": vox.coords})[0]
+
+    def warmup(self, rounds: int = 2) -> None:
+        """Run a synthetic cloud through so the first request does not pay for lazy set-up."""
+        rng = np.random.default_rng(0)
+        lo = [self.config.x_range[0], self.config.y_range[0], self.config.z_range[0]]
+        hi = [self.config.x_range[1], self.config.y_range[1], self.config.z_range[1]]
+        pts = np.c_[rng.uniform(lo, hi, (20000, 3)), rng.uniform(0, 1, 20000)].astype(np.float32)
+        for _ in range(rounds):
+            self.detect(pts)

@@ -1,0 +1,82 @@
+"""The service's wire format: what `POST /v1/detect` answers, as pydantic models.
+
+The one definition of the JSON both sides speak: the server builds these, the client SDK parses
+the answer back into them. Pydantic only (no FastAPI, no onnxruntime), so the client can import
+this module with nothing but pydantic installed.
+"""
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+API_VERSION = "v1"
+
+
+class CameraBox(BaseModel):
+    """The detection in KITTI's camera-2 frame (present when a calib was sent)."""
+
+    bbox: list[float] = Field(description="2D box in the image, pixels: left, top, right, bottom")
+    location: list[float] = Field(description="bottom centre x, y, z in the rectified camera frame, m")
+    dimensions: list[float] = Field(description="h, w, l in metres (KITTI's order)")
+    rotation_y: float
+    alpha: float
+    truncated: float
+    kitti_line: str = Field(description="the detection as a line of a KITTI result file")
+
+
+class Detection(BaseModel):
+    """One oriented 3D box in the LiDAR frame (x forward, y left, z up, metres, radians)."""
+
+    model_config = ConfigDict(populate_by_name=True)
+
+    cls: str = Field(alias="class", description="class name, e.g. Car")
+    score: float = Field(ge=0.0, le=1.0)
+    x: float
+    y: float
+    z: float = Field(description="height of the box's centre")
+    l: float = Field(description="length along the heading")
+    w: float = Field(description="width across the heading")
+    h: float = Field(description="height")
+    yaw: float = Field(description="heading about z, radians, 0 = +x, counter-clockwise")
+    corners: list[list[float]] | None = Field(
+        default=None, description="8 corners (x, y, z) in the LiDAR frame, when asked for")
+    camera: CameraBox | None = None
+
+
+class PointCounts(BaseModel):
+    received: int = Field(description="rows in the upload")
+    kept: int = Field(description="finite rows inside the model's range")
+    dropped_invalid: int = Field(description="rows with NaN or Inf, dropped")
+
+
+class Timings(BaseModel):
+    """Wall time of each stage of this request, milliseconds."""
+
+    model_config = ConfigDict(populate_by_name=True)
+
+    parse: float
+    voxelize: float
+    vfe: float
+    net: float = Field(alias="3dnet")
+    decode_nms: float
+    total: float
+
+
+class ModelRef(BaseModel):
+    name: str
+    preset: str
+    hash: str = Field(description="short SHA-256 of the bundle's manifest")
+    runtime: str = Field(description="execution provider and precision, e.g. CPUExecutionProvider fp32")
+
+
+class DetectResponse(BaseModel):
+    model_config = ConfigDict(populate_by_name=True)
+
+    detections: list[Detection]
+    points: PointCounts
+    voxels: int
+    timings_ms: Timings
+    model: ModelRef
+
+
+class ErrorResponse(BaseModel):
+    detail: str

@@ -1,0 +1,64 @@
+"""A real `yolo3d serve` process on a free localhost port, for the tests of the service, the
+client and the Docker image's command."""
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Iterator
+
+from tests.conftest import REPO
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> None:
+    """Poll /readyz until 200; fail with the server's output if it exits or never gets ready."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            out = proc.stdout.read() if proc.stdout else ""
+            raise RuntimeError(f"the server exited with {proc.returncode}:\n{out}")
+        try:
+            with urllib.request.urlopen(f"{url}/readyz", timeout=2) as r:
+                if r.status == 200:
+                    return
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            pass
+        time.sleep(0.2)
+    raise RuntimeError(f"{url} not ready after {timeout} s")
+
+
+@contextlib.contextmanager
+def serve(env: dict | None = None, args: list[str] | None = None,
+          cwd: Path | None = None, python: str = sys.executable) -> Iterator[str]:
+    """Run `python -m yolo3d.cli serve --port P [args]` and yield its base URL; stopped with
+    SIGTERM (and killed if it lingers) on exit."""
+    port = free_port()
+    full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+    if cwd is None:
+        full_env["PYTHONPATH"] = str(REPO)
+    proc = subprocess.Popen([python, "-m", "yolo3d.cli", "serve", "--port", str(port),
+                             *(args or [])], cwd=cwd or REPO, env=full_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(url, proc)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
