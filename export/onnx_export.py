@@ -12,6 +12,7 @@ and the two are joined with onnx.compose.
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -116,7 +117,10 @@ def export_graphs(model: Yolo3D, out_dir: Path) -> tuple[Path, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     model = model.eval()
     vfe, net = out_dir / "vfe.onnx", out_dir / "3dnet.onnx"
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # The TorchScript exporter is deprecated since torch 2.9 but is the one that exports
+        # these graphs with a dynamic N; its notice would bury the command's own output.
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
         export_vfe(model, vfe)
         export_3dnet(model, net)
     for p in (vfe, net):

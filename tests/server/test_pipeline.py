@@ -1,0 +1,121 @@
+"""The in-process served pipeline: runtimes, options, edge-sized clouds (torch-free)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model import kitti
+from model.results import detections_to_labels
+from server.bundle import load_bundle
+from server.pipeline import Pipeline, RuntimeUnavailable, resolve_runtime
+from tests.conftest import SAMPLE_IDS
+from yolo3d.cli import main
+
+CPU, OV, CUDA = "CPUExecutionProvider", "OpenVINOExecutionProvider", "CUDAExecutionProvider"
+
+
+@pytest.fixture(scope="module")
+def pipeline():
+    return Pipeline(provider="cpu", precision="fp32")
+
+
+@pytest.fixture(scope="module")
+def cloud(kitti_root):
+    return kitti.read_velodyne(kitti.FramePaths(kitti_root, "000001").velodyne)
+
+
+def test_runtime_choice():
+    b = load_bundle()
+    assert resolve_runtime("auto", "auto", b, [CUDA, CPU]) == ("cuda", "fp16")
+    assert resolve_runtime("auto", "auto", b, [OV, CPU]) == ("openvino", "bf16")
+    assert resolve_runtime("auto", "auto", b, [CPU]) == ("cpu", "fp32")
+    assert resolve_runtime("cpu", "int8", b, [OV, CPU]) == ("cpu", "int8")
+    assert resolve_runtime("openvino", "fp32", b, [OV, CPU]) == ("openvino", "fp32")
+    with pytest.raises(RuntimeUnavailable, match="CUDAExecutionProvider is not in this"):
+        resolve_runtime("cuda", "auto", b, [CPU])
+    with pytest.raises(RuntimeUnavailable, match="bf16 runs on the OpenVINO EP only"):
+        resolve_runtime("cpu", "bf16", b, [CPU])
+    with pytest.raises(ValueError, match="provider must be one of"):
+        resolve_runtime("tpu", "auto", b, [CPU])
+    with pytest.raises(ValueError, match="precision must be one of"):
+        resolve_runtime("cpu", "fp8", b, [CPU])
+
+
+def test_detects_cars_in_a_real_frame(pipeline, cloud):
+    r = pipeline.detect(cloud)
+    det = r.detections
+    assert len(det) >= 3 and set(det.classes.tolist()) <= {0, 1, 2}
+    assert (np.diff(det.scores) <= 0).all() and (det.scores >= pipeline.config.score_threshold).all()
+    assert set(r.timings_ms) == {"voxelize", "vfe", "3dnet", "decode_nms", "total"}
+    assert r.timings_ms["total"] >= r.timings_ms["vfe"] + r.timings_ms["3dnet"] > 0
+    assert r.voxels.points_received == len(cloud) and 0 < r.voxels.points_in_range < len(cloud)
+    cfg = pipeline.config
+    inside = ((det.boxes[:, 0] >= cfg.x_range[0]) & (det.boxes[:, 0] < cfg.x_range[1])
+              & (det.boxes[:, 1] >= cfg.y_range[0]) & (det.boxes[:, 1] < cfg.y_range[1]))
+    assert inside.all()
+    cars = det.boxes[det.classes == 0]
+    assert len(cars) and ((cars[:, 3] > 3.0) & (cars[:, 3] < 6.0)).all()  # car-sized lengths
+
+
+def test_options(pipeline, cloud):
+    base = pipeline.detect(cloud, score_threshold=0.2)
+    high = pipeline.detect(cloud, score_threshold=0.6)
+    assert len(high.detections) < len(base.detections)
+    assert np.isin(high.detections.scores, base.detections.scores).all()
+    cars = pipeline.detect(cloud, score_threshold=0.2, classes=("Car",)).detections
+    assert len(cars) and (cars.classes == 0).all()
+    two = pipeline.detect(cloud, score_threshold=0.2, max_detections=2).detections
+    np.testing.assert_array_equal(two.scores, base.detections.scores[:2])
+    for bad, msg in [(dict(score_threshold=1.5), "score_threshold"), (dict(nms_iou=0.0), "nms_iou"),
+                     (dict(max_detections=0), "max_detections"),
+                     (dict(classes=("Truck",)), "unknown classes")]:
+        with pytest.raises(ValueError, match=msg):
+            pipeline.detect(cloud, **bad)
+
+
+def test_same_cloud_same_boxes_in_any_order(pipeline, cloud):
+    a = pipeline.detect(cloud).detections
+    b = pipeline.detect(cloud[np.random.default_rng(0).permutation(len(cloud))]).detections
+    np.testing.assert_array_equal(a.boxes, b.boxes)
+    np.testing.assert_array_equal(a.scores, b.scores)
+
+
+@pytest.mark.parametrize("kind", ["empty", "all_nan", "out_of_range"])
+def test_clouds_without_voxels_give_no_boxes(pipeline, cloud, kind):
+    pts = {"empty": np.zeros((0, 4), np.float32),
+           "all_nan": np.full((100, 4), np.nan, np.float32),
+           "out_of_range": cloud + np.array([500, 0, 0, 0], np.float32)}[kind]
+    r = pipeline.detect(pts)
+    assert len(r.detections) == 0 and len(r.voxels.coords) == 0
+    assert r.timings_ms["vfe"] == r.timings_ms["3dnet"] == 0.0
+    assert r.voxels.points_nonfinite == (100 if kind == "all_nan" else 0)
+
+
+def test_one_voxel_and_the_cap(pipeline):
+    one = pipeline.detect(np.array([[10.0, 0.0, -1.0, 0.5]], np.float32))
+    assert len(one.voxels.coords) == 1 and one.timings_ms["3dnet"] > 0
+    rng = np.random.default_rng(0)
+    dense = np.c_[rng.uniform([0, -40, -3], [70.4, 40, 1], (400_000, 3)),
+                  rng.uniform(0, 1, 400_000)].astype(np.float32)
+    r = pipeline.detect(dense)
+    assert len(r.voxels.coords) == pipeline.config.max_voxels
+    assert np.isfinite(r.detections.boxes).all()
+
+
+def test_predict_command_writes_what_the_pipeline_detects(tmp_path, kitti_root, pipeline):
+    split = tmp_path / "three.txt"
+    split.write_text("\n".join(SAMPLE_IDS) + "\n")
+    out = tmp_path / "pred"
+    assert main(["predict", "--data", str(kitti_root), "--split", str(split), "--out", str(out),
+                 "--provider", "cpu", "--score-threshold", "0.3"]) == 0
+    for fid in SAMPLE_IDS:
+        written = kitti.read_labels(out / f"{fid}.txt")
+        paths = kitti.FramePaths(kitti_root, fid)
+        det = pipeline.detect(kitti.read_velodyne(paths.velodyne), score_threshold=0.3).detections
+        want = detections_to_labels(det, pipeline.config, kitti.read_calib(paths.calib),
+                                    paths.image_size())
+        assert len(written) == len(want) > 0
+        np.testing.assert_allclose(written.location, want.location, atol=0.01)
+        np.testing.assert_allclose(written.score, want.score, atol=1e-4)
+    assert main(["predict", "--data", str(kitti_root), "--split", "nope", "--out",
+                 str(tmp_path / "x")]) == 2
