@@ -156,7 +156,7 @@ def training_summary(state: dict) -> dict:
 
 
 def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
-                  precisions: tuple[str, ...] = PRECISIONS, calibration_data: Path | None = None,
+                  precisions: tuple[str, ...] = ("fp32", "fp16"), calibration_data: Path | None = None,
                   progress: bool = False) -> Path:
     """Write the bundle of `checkpoint` into the folder `out`; -> the manifest's path.
 

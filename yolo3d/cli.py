@@ -250,8 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True, help="a checkpoint of `yolo3d train`")
     p.add_argument("--out", required=True, help="bundle folder to write, e.g. bundles/NAME")
     p.add_argument("--name", default=None, help="the bundle's name (default: the folder's)")
-    p.add_argument("--precisions", default="fp32,fp16,int8",
-                   help="comma-separated variants among fp32, fp16, int8 (default all three)")
+    p.add_argument("--precisions", default="fp32,fp16",
+                   help="comma-separated variants among fp32, fp16, int8 (default fp32,fp16; int8 "
+                        "loses most of the AP of this model: docs/export.md)")
     p.add_argument("--calibration-data", default=None,
                    help="KITTI-layout root whose frames calibrate int8 (synthetic frames do)")
     p.set_defaults(func=_export)

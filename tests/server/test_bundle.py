@@ -28,7 +28,7 @@ def _write(path, manifest):
 def test_shipped_bundle_loads():
     b = load_bundle()
     assert b.path == DEFAULT_BUNDLE and b.preset == "fast"
-    assert {"fp32", "fp16", "int8"} <= set(b.precisions)
+    assert b.precisions == ("fp32", "fp16")
     assert b.hash == sha256(DEFAULT_BUNDLE / MANIFEST)[:16]
     assert b.graph("fp32", "3dnet").name == "3dnet.onnx"
     with pytest.raises(BundleError, match="no bf16"):

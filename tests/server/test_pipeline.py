@@ -29,7 +29,8 @@ def test_runtime_choice():
     assert resolve_runtime("auto", "auto", b, [CUDA, CPU]) == ("cuda", "fp16")
     assert resolve_runtime("auto", "auto", b, [OV, CPU]) == ("openvino", "bf16")
     assert resolve_runtime("auto", "auto", b, [CPU]) == ("cpu", "fp32")
-    assert resolve_runtime("cpu", "int8", b, [OV, CPU]) == ("cpu", "int8")
+    with pytest.raises(RuntimeUnavailable, match="has no int8 graphs"):
+        resolve_runtime("cpu", "int8", b, [OV, CPU])  # the shipped bundle leaves int8 out
     assert resolve_runtime("openvino", "fp32", b, [OV, CPU]) == ("openvino", "fp32")
     with pytest.raises(RuntimeUnavailable, match="CUDAExecutionProvider is not in this"):
         resolve_runtime("cuda", "auto", b, [CPU])

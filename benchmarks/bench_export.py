@@ -1,0 +1,94 @@
+"""PyTorch eager vs onnxruntime (CPU EP, fp32), per graph and per preset, on real KITTI frames.
+
+    .venv/bin/python benchmarks/bench_export.py [--presets fast paper] [--runs 5]
+
+For each preset a model is built (weights do not change the time), exported with
+`export.onnx_export.export_graphs`, and each graph is timed on the same voxels in the same loop:
+the VFE (voxels -> features) and 3DNet (features + coords -> head; for PyTorch the scatter into
+the BEV grid is `networks.scatter_to_bev`, for onnxruntime it runs inside 3dnet.onnx). Median ms
+per frame, single process, default thread counts (torch and onnxruntime both use every core).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from export.onnx_export import export_graphs
+from model import kitti
+from model.config import get_config
+from model.dataset import with_batch_index
+from model.networks import Yolo3D, scatter_to_bev
+from model.voxelize import voxelize
+
+SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "kitti_samples"
+
+
+def _median_ms(fn, runs: int) -> float:
+    fn()  # warm-up: first calls pay for allocation and kernel selection
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(times))
+
+
+def bench_preset(preset: str, runs: int) -> dict[str, float]:
+    cfg = get_config(preset)
+    torch.manual_seed(0)
+    model = Yolo3D(cfg).eval()
+    folder = Path(tempfile.mkdtemp())
+    vfe_path, net_path = export_graphs(model, folder)
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    vfe = ort.InferenceSession(str(vfe_path), so, providers=["CPUExecutionProvider"])
+    net = ort.InferenceSession(str(net_path), so, providers=["CPUExecutionProvider"])
+    points = kitti.read_velodyne(SAMPLES / "training" / "velodyne" / "000001.bin")
+    v = voxelize(points, cfg)
+    tv, tn = torch.from_numpy(v.voxels), torch.from_numpy(v.num_points.astype(np.int64))
+    tc = torch.from_numpy(with_batch_index(v.coords, 0))
+    features = vfe.run(None, {"voxels": v.voxels, "num_points": v.num_points})[0]
+    tf = torch.from_numpy(features)
+
+    def torch_net():
+        return model.net(scatter_to_bev(tf, tc, 1, cfg))
+
+    with torch.inference_mode():
+        out = {
+            "torch vfe": _median_ms(lambda: model.fln(tv, tn), runs),
+            "ort vfe": _median_ms(lambda: vfe.run(None, {"voxels": v.voxels,
+                                                         "num_points": v.num_points}), runs),
+            "torch 3dnet": _median_ms(torch_net, runs),
+            "ort 3dnet": _median_ms(lambda: net.run(None, {"features": features,
+                                                           "coords": v.coords}), runs),
+        }
+    out["voxels"] = len(v.coords)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--presets", nargs="+", default=["fast", "paper"])
+    ap.add_argument("--runs", type=int, default=5)
+    args = ap.parse_args()
+    print(f"torch {torch.__version__} ({torch.get_num_threads()} threads), onnxruntime "
+          f"{ort.__version__}, load average {os.getloadavg()[0]:.2f}, real KITTI frame 000001, "
+          f"median of {args.runs}")
+    print(f"{'preset':<7} {'voxels':>7} {'graph':<6} {'torch ms':>10} {'ort ms':>10} {'torch/ort':>10}")
+    for preset in args.presets:
+        r = bench_preset(preset, args.runs)
+        for graph in ("vfe", "3dnet"):
+            t, o = r[f"torch {graph}"], r[f"ort {graph}"]
+            print(f"{preset:<7} {r['voxels']:>7} {graph:<6} {t:>10.1f} {o:>10.1f} {t / o:>10.2f}")
+    print(f"load average at the end {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
