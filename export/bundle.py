@@ -57,9 +57,12 @@ def _set_metadata(path: Path, config: Config, graph: str, precision: str) -> Non
 
 def _to_fp16(src: Path, dst: Path) -> None:
     """fp16 weights and arithmetic, float32 at the graph's edges so callers do not change."""
-    from onnxruntime.transformers.float16 import convert_float_to_float16
+    from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
 
-    m = convert_float_to_float16(onnx.load(str(src)), keep_io_types=True)
+    # The scatters of the sparse first convolution stay fp32: onnxruntime's CPU EP has no fp16
+    # ScatterND with reduction, and sums of many patches are where fp16 would round worst.
+    m = convert_float_to_float16(onnx.load(str(src)), keep_io_types=True,
+                                 op_block_list=list(DEFAULT_OP_BLOCK_LIST) + ["ScatterND"])
     _sort_nodes(m.graph)  # the converter appends its input casts after their consumers
     onnx.save(m, str(dst))
 

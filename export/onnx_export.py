@@ -3,12 +3,12 @@
     vfe.onnx    voxels (N, T, 7) float32, num_points (N,) int32  ->  features (N, C) float32
     3dnet.onnx  features (N, C) float32, coords (N, 3) int32 (z, y, x)  ->  head (1, A*(8+K), H', W')
 
-N is a dynamic axis. The BEV grid is built inside 3dnet.onnx: ConstantOfShape zeros, one
-ScatterND of the N x C feature values straight into their NCHW positions, a Reshape. So no dense
-grid ever crosses from the host to a device, the zeros are not folded into the model file (as
-exporting `torch.zeros` + `index_put` would do: a 90 MB constant for `fast`), and no transpose
-is paid. The CNN after the scatter is exported by torch; the front is written with onnx.helper
-and the two are joined with onnx.compose.
+N is a dynamic axis. The scatter into the bird's-eye view happens inside 3dnet.onnx, and in a
+form that never builds the dense C*D x H x W grid at all: the first convolution is computed
+from the voxels (`_sparse_first_conv`), which is exact and several times cheaper than filling
+and convolving a grid that is 99.8 % zeros. No dense grid crosses from the host to a device and
+no zero grid is folded into the model file (as exporting `torch.zeros` + `index_put` would:
+a 90 MB constant for `fast`). The rest of the CNN is exported by torch, BatchNorm folded.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from onnx import TensorProto, helper
 from model.config import Config
 from model.networks import Yolo3D
 
-OPSET = 17
+OPSET = 17  # 16+ for ScatterND's reduction='add'
 
 
 class _VFEGraph(torch.nn.Module):
@@ -48,47 +48,132 @@ def export_vfe(model: Yolo3D, path: Path) -> None:
                       dynamo=False)
 
 
-def _scatter_front(config: Config) -> onnx.ModelProto:
-    """features (N, C), coords (N, 3) int32 -> grid (1, C*D, H, W): element (n, c) goes to
-    channel c*D + z (the layout of `networks.scatter_to_bev`) at row y, column x."""
+def _sparse_first_conv(net: onnx.ModelProto, config: Config) -> onnx.ModelProto:
+    """The exported CNN (input grid (1, C*D, H, W)) -> the same function of features (N, C) and
+    coords (N, 3) int32 (z, y, x), its first convolution computed from the voxels alone.
+
+    The grid is zero but where a voxel sits, so the first (k x k, stride 1, 'same') convolution
+    is the sum of each voxel's contribution: its C features meet the weights of its own
+    channels c*D + z, giving a k x k x F patch around its cell. In ONNX: a one-hot over z
+    spreads the features to their C*D channels (N, C*D), one MatMul with the weights
+    rearranged to (C*D, k*k*F) gives every patch, and one ScatterElements with reduction 'add'
+    sums the patches into a zero (H + 2p, W + 2p, F) map, cropped, transposed to NCHW and
+    biased. The same numbers as the dense convolution (up to float summation order) at a
+    fraction of the cost: the C*D x H x W grid (90 MB for `fast`, 720 MB for `paper`) is never
+    built or zero-filled, and N x C*D x k*k*F multiplies replace H x W x C*D x k*k*F."""
+    g = net.graph
+    first = [n for n in g.node if "grid" in n.input]
+    if len(first) != 1 or first[0].op_type != "Conv":
+        raise ValueError("expected the grid to feed exactly one Conv")
+    conv = first[0]
+    attrs = {a.name: helper.get_attribute_value(a) for a in conv.attribute}
+    inits = {t.name: t for t in g.initializer}
+    weight = onnx.numpy_helper.to_array(inits[conv.input[1]]).astype(np.float32)  # (F, CD, k, k)
+    f, cd, k, _ = weight.shape
+    p = k // 2
+    if (attrs.get("strides", [1, 1]) != [1, 1] or attrs.get("dilations", [1, 1]) != [1, 1]
+            or attrs.get("group", 1) != 1 or attrs.get("pads", [0] * 4) != [p] * 4 or k % 2 == 0):
+        raise ValueError(f"the first conv must be odd-sized, stride 1, 'same': got {attrs}")
+    bias = (onnx.numpy_helper.to_array(inits[conv.input[2]]).astype(np.float32)
+            if len(conv.input) > 2 else np.zeros(f, np.float32))
     w, h, d = config.grid_size
     c = config.fln_out
-    plane = h * w
+    assert cd == c * d
+    # A voxel at (y, x) reaches output (y - ky + p, x - kx + p) through tap (ky, kx); in the
+    # map padded by p that is (y - ky + 2p, x - kx + 2p), always inside it.
+    taps = [(ky, kx) for ky in range(k) for kx in range(k)]
+    wmat = np.stack([weight[:, :, ky, kx].T for ky, kx in taps], axis=1).reshape(cd, k * k * f)
+    out = conv.output[0]
     nodes = [
         helper.make_node("Cast", ["coords"], ["coords64"], to=TensorProto.INT64),
-        # flat NCHW offset of (channel z, y, x): z*H*W + y*W + x, as a dot with (H*W, W, 1)
-        helper.make_node("Mul", ["coords64", "strides"], ["scaled"]),
-        helper.make_node("ReduceSum", ["scaled", "axis1"], ["base"], keepdims=1),  # (N, 1)
-        # feature c of every voxel sits D planes further per c: + c*D*H*W
-        helper.make_node("Add", ["base", "channel_offsets"], ["index2d"]),  # (N, C)
-        helper.make_node("Reshape", ["index2d", "col"], ["indices"]),  # (N*C, 1)
-        helper.make_node("Reshape", ["features", "flat"], ["updates"]),  # (N*C,)
-        helper.make_node("ConstantOfShape", ["grid_len"], ["zeros"],
+        helper.make_node("Split", ["coords64"], ["z2", "y2", "x2"], axis=1, num_outputs=3)
+        if OPSET >= 18 else
+        helper.make_node("Split", ["coords64", "ones3"], ["z2", "y2", "x2"], axis=1),  # (N, 1) each
+        # The voxels of one (y, x) column, at different heights, share their patches' targets:
+        # sum them per column first, so every later scatter writes each place once (threads
+        # split a scatter's updates, and two updates of one place would race).
+        helper.make_node("Mul", ["y2", "width"], ["row_start"]),
+        helper.make_node("Add", ["row_start", "x2"], ["col2"]),
+        helper.make_node("Reshape", ["col2", "flat"], ["col"]),  # (N,)
+        helper.make_node("Unique", ["col"], ["columns", "first", "column_of", "count"], sorted=1),
+        helper.make_node("Shape", ["columns"], ["m"]),  # (1,): M columns
+        helper.make_node("Concat", ["m", "cd"], ["stack_shape"], axis=0),
+        helper.make_node("ConstantOfShape", ["stack_shape"], ["stack0"],
                          value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
-        helper.make_node("ScatterND", ["zeros", "indices", "updates"], ["scattered"]),
-        helper.make_node("Reshape", ["scattered", "grid_shape"], ["grid"]),
+        # feature c of a voxel at height z goes to row `its column`, channel c*D + z: no two
+        # voxels share a place, so no reduction is needed
+        helper.make_node("Unsqueeze", ["column_of", "axis1"], ["row2"]),  # (N, 1)
+        helper.make_node("Mul", ["z2", "one_i"], ["z_col"]),
+        helper.make_node("Add", ["z_col", "channel_base"], ["chan"]),  # (N, C): c*D + z
+        helper.make_node("Expand", ["row2", "n_by_c_shape"], ["rows"]),  # (N, C)
+        helper.make_node("Unsqueeze", ["rows", "axis2"], ["rows3"]),
+        helper.make_node("Unsqueeze", ["chan", "axis2"], ["chan3"]),
+        helper.make_node("Concat", ["rows3", "chan3"], ["where3"], axis=2),  # (N, C, 2)
+        helper.make_node("ScatterND", ["stack0", "where3", "features"], ["stack"]),  # (M, C*D)
+        helper.make_node("MatMul", ["stack", "w_taps"], ["patches2d"]),  # (M, k*k*F)
+        helper.make_node("Reshape", ["patches2d", "m_by_kk_by_f"], ["patches"]),  # (M, k*k, F)
+        helper.make_node("Div", ["columns", "width1"], ["col_y"]),
+        helper.make_node("Mod", ["columns", "width1"], ["col_x"]),
+        helper.make_node("Unsqueeze", ["col_y", "axis1"], ["col_y2"]),
+        helper.make_node("Unsqueeze", ["col_x", "axis1"], ["col_x2"]),
+        helper.make_node("Concat", ["col_y2", "col_x2"], ["col_yx"], axis=1),  # (M, 2)
+        helper.make_node("ConstantOfShape", ["padded_shape"], ["summed_0"],
+                         value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
     ]
-    inits = [
-        helper.make_tensor("strides", TensorProto.INT64, [1, 3], [plane, w, 1]),
-        helper.make_tensor("axis1", TensorProto.INT64, [1], [1]),
-        helper.make_tensor("channel_offsets", TensorProto.INT64, [1, c],
-                           (np.arange(c) * d * plane).tolist()),
-        helper.make_tensor("col", TensorProto.INT64, [2], [-1, 1]),
+    for t, (ky, kx) in enumerate(taps):
+        # one scatter per tap: within a tap, distinct columns reach distinct places
+        nodes += [
+            helper.make_node("Add", ["col_yx", f"tap_{t}"], [f"where_{t}"]),  # (M, 2)
+            helper.make_node("Gather", ["patches", f"t_{t}"], [f"patch_{t}"], axis=1),  # (M, F)
+            helper.make_node("ScatterND", [f"summed_{t}", f"where_{t}", f"patch_{t}"],
+                             [f"summed_{t + 1}"], reduction="add"),
+        ]
+    nodes += [
+        helper.make_node("Slice", [f"summed_{len(taps)}", "crop_start", "crop_end", "crop_axes"],
+                         ["cropped"]),
+        helper.make_node("Transpose", ["cropped"], ["chw"], perm=[2, 0, 1]),  # (F, H, W)
+        helper.make_node("Unsqueeze", ["chw", "axis0"], ["nchw"]),
+        helper.make_node("Add", ["nchw", "first_bias"], [out]),
+    ]
+    new_inits = [
+        helper.make_tensor("ones3", TensorProto.INT64, [3], [1, 1, 1]),
+        helper.make_tensor("width", TensorProto.INT64, [1, 1], [w]),
+        helper.make_tensor("width1", TensorProto.INT64, [1], [w]),
+        helper.make_tensor("one_i", TensorProto.INT64, [1, 1], [1]),
         helper.make_tensor("flat", TensorProto.INT64, [1], [-1]),
-        helper.make_tensor("grid_len", TensorProto.INT64, [1], [c * d * plane]),
-        helper.make_tensor("grid_shape", TensorProto.INT64, [4], [1, c * d, h, w]),
+        helper.make_tensor("cd", TensorProto.INT64, [1], [cd]),
+        helper.make_tensor("axis0", TensorProto.INT64, [1], [0]),
+        helper.make_tensor("axis1", TensorProto.INT64, [1], [1]),
+        helper.make_tensor("axis2", TensorProto.INT64, [1], [2]),
+        onnx.numpy_helper.from_array((np.arange(c, dtype=np.int64) * d)[None], "channel_base"),
+        helper.make_tensor("n_by_c_shape", TensorProto.INT64, [2], [1, c]),
+        onnx.numpy_helper.from_array(wmat.astype(np.float32), "w_taps"),
+        helper.make_tensor("m_by_kk_by_f", TensorProto.INT64, [3], [-1, k * k, f]),
+        helper.make_tensor("padded_shape", TensorProto.INT64, [3], [h + 2 * p, w + 2 * p, f]),
+        helper.make_tensor("crop_start", TensorProto.INT64, [2], [p, p]),
+        helper.make_tensor("crop_end", TensorProto.INT64, [2], [p + h, p + w]),
+        helper.make_tensor("crop_axes", TensorProto.INT64, [2], [0, 1]),
+        onnx.numpy_helper.from_array(bias.reshape(1, f, 1, 1), "first_bias"),
     ]
+    for t, (ky, kx) in enumerate(taps):
+        new_inits += [onnx.numpy_helper.from_array(np.array([[2 * p - ky, 2 * p - kx]], np.int64),
+                                                   f"tap_{t}"),
+                      helper.make_tensor(f"t_{t}", TensorProto.INT64, [], [t])]
+    body = [n for n in g.node if n is not conv]
+    used = {name for n in body for name in n.input}
+    kept_inits = [t for t in g.initializer if t.name in used]
     graph = helper.make_graph(
-        nodes, "scatter_to_bev",
+        nodes + body, g.name,
         [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["N", c]),
          helper.make_tensor_value_info("coords", TensorProto.INT32, ["N", 3])],
-        [helper.make_tensor_value_info("grid", TensorProto.FLOAT, [1, c * d, h, w])],
-        inits)
-    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
+        list(g.output), kept_inits + new_inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
+    model.ir_version = net.ir_version
+    return model
 
 
 def export_3dnet(model: Yolo3D, path: Path) -> None:
-    """The in-graph scatter + 3DNet as 3dnet.onnx."""
+    """3DNet as 3dnet.onnx, taking the voxels' features and coords (see _sparse_first_conv)."""
     import io
 
     cfg = model.config
@@ -97,18 +182,7 @@ def export_3dnet(model: Yolo3D, path: Path) -> None:
     grid = torch.zeros(1, cfg.bev_channels, h, w)
     torch.onnx.export(model.net.eval(), (grid,), buffer, opset_version=OPSET,
                       input_names=["grid"], output_names=["head"], dynamo=False)
-    net = onnx.load_from_string(buffer.getvalue())
-    front = _scatter_front(cfg)
-    front.ir_version = net.ir_version
-    merged = onnx.compose.merge_models(front, net, io_map=[("grid", "grid")])
-    # merge_models lists the default domain once per input model; tools that look for exactly
-    # one (onnxruntime's quantiser) refuse a model that names it twice.
-    opsets = {o.domain: max(o.version, 0) for o in merged.opset_import}
-    for o in merged.opset_import:
-        opsets[o.domain] = max(opsets[o.domain], o.version)
-    del merged.opset_import[:]
-    merged.opset_import.extend(helper.make_opsetid(d, v) for d, v in opsets.items())
-    onnx.save(merged, str(path))
+    onnx.save(_sparse_first_conv(onnx.load_from_string(buffer.getvalue()), cfg), str(path))
 
 
 def export_graphs(model: Yolo3D, out_dir: Path) -> tuple[Path, Path]:
