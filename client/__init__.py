@@ -1,1 +1,36 @@
-"""The Python client SDK and the `detect` command. Imports nothing of the other packages."""
+"""The Python client SDK of the yolo3d service and the `yolo3d detect` command.
+
+    from client import Yolo3DClient
+    with Yolo3DClient("http://localhost:8000") as c:
+        print(c.detect("000001.bin").detections)
+
+Of the project's other packages it imports only `server.schemas` (pydantic models, the one
+definition of the wire format); no torch, onnx, onnxruntime or FastAPI. The names below are
+resolved on first use (PEP 562): `import client.command`, which the `yolo3d` CLI does to list
+its subcommands, must not need httpx or pydantic, which a base install (numpy, tqdm,
+matplotlib) does not have.
+"""
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "Yolo3DClient": "client.sdk", "AsyncYolo3DClient": "client.sdk",
+    "Yolo3DError": "client.sdk", "Yolo3DHTTPError": "client.sdk",
+    "Yolo3DConnectionError": "client.sdk",
+    "DetectResponse": "server.schemas", "Detection": "server.schemas",
+    "CameraBox": "server.schemas", "PointCounts": "server.schemas", "Timings": "server.schemas",
+    "ModelRef": "server.schemas",
+}
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'client' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])

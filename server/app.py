@@ -47,7 +47,10 @@ ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 408, 413, 415, 4
 
 
 class DetectQuery(BaseModel):
-    """Query parameters of /v1/detect; out-of-range values are answered with 422."""
+    """Query parameters of /v1/detect; out-of-range values are answered with 422, and so are
+    unknown names (a misspelt `score_treshold` must not silently mean the default)."""
+
+    model_config = {"extra": "forbid"}
 
     score_threshold: float | None = Field(default=None, ge=0.0, le=1.0,
                                           description="default: the model's (manifest config)")
@@ -67,8 +70,13 @@ class DetectQuery(BaseModel):
 
 
 class ClientError(Exception):
-    def __init__(self, status: int, detail: str, headers: dict | None = None):
+    """A refusal: `status` and `detail` go to the client, `reason` labels yolo3d_rejected_total
+    (the status code unless said otherwise)."""
+
+    def __init__(self, status: int, detail: str, headers: dict | None = None,
+                 reason: str | None = None):
         self.status, self.detail, self.headers = status, detail, headers
+        self.reason = reason or str(status)
 
 
 class Gate:
@@ -137,7 +145,7 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
 
     @app.exception_handler(ClientError)
     async def _client_error(request: Request, e: ClientError):
-        service.metrics.rejected[str(e.status)] += 1
+        service.metrics.rejected[e.reason] += 1
         return JSONResponse({"detail": e.detail}, status_code=e.status, headers=e.headers)
 
     @app.exception_handler(RequestValidationError)
@@ -145,7 +153,9 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
         parts = []
         for err in e.errors():
             where = ".".join(str(x) for x in err.get("loc", ()) if x != "query")
-            parts.append(f"{where}: {err.get('msg')}")
+            msg = "unknown parameter" if err.get("type") == "extra_forbidden" else err.get("msg")
+            parts.append(f"{where}: {msg}")
+        service.metrics.rejected["422"] += 1
         return JSONResponse({"detail": "invalid request: " + "; ".join(parts)}, status_code=422)
 
     @app.exception_handler(Exception)
@@ -182,10 +192,9 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
         p = ready_pipeline()
         classes = _parse_classes(q.classes, p.config.classes)
         if not service.gate.enter():
-            service.metrics.rejected["overloaded"] += 1
             raise ClientError(503, f"server busy: {service.gate.capacity} requests are already "
                                    "running or queued; retry shortly",
-                              {"Retry-After": str(settings.retry_after_s)})
+                              {"Retry-After": str(settings.retry_after_s)}, reason="overloaded")
         service.metrics.in_flight += 1
         try:
             t0 = time.perf_counter()

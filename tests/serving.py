@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import tempfile
 import socket
 import subprocess
 import sys
@@ -27,8 +28,7 @@ def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            out = proc.stdout.read() if proc.stdout else ""
-            raise RuntimeError(f"the server exited with {proc.returncode}:\n{out}")
+            raise RuntimeError(f"the server exited with {proc.returncode}")
         try:
             with urllib.request.urlopen(f"{url}/readyz", timeout=2) as r:
                 if r.status == 200:
@@ -48,12 +48,18 @@ def serve(env: dict | None = None, args: list[str] | None = None,
     full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
     if cwd is None:
         full_env["PYTHONPATH"] = str(REPO)
+    # The log goes to a file: a pipe nobody reads fills up and blocks the server.
+    log = tempfile.NamedTemporaryFile("w+", prefix="yolo3d-serve-", suffix=".log", delete=False)
     proc = subprocess.Popen([python, "-m", "yolo3d.cli", "serve", "--port", str(port),
                              *(args or [])], cwd=cwd or REPO, env=full_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=log, stderr=subprocess.STDOUT, text=True)
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_ready(url, proc)
+        try:
+            wait_ready(url, proc)
+        except RuntimeError as e:
+            log.seek(0)
+            raise RuntimeError(f"{e}; its output:\n{log.read()[-4000:]}") from None
         yield url
     finally:
         proc.terminate()
@@ -62,3 +68,5 @@ def serve(env: dict | None = None, args: list[str] | None = None,
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+        log.close()
+        os.unlink(log.name)

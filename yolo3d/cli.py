@@ -142,7 +142,10 @@ def _serve(args: argparse.Namespace) -> int:
     import logging
     import os
 
+    import signal
+
     from server.bundle import load_bundle
+    from server.pipeline import resolve_runtime
     from server.settings import Settings
 
     given = {k: getattr(args, k) for k in ("model", "host", "port", "workers", "provider",
@@ -150,6 +153,7 @@ def _serve(args: argparse.Namespace) -> int:
     settings = Settings(**given)  # the command line over YOLO3D_* variables over defaults
     # Check the bundle before binding the port: a bad one is one clear line and exit 2.
     bundle = load_bundle(settings.model)
+    resolve_runtime(settings.provider, settings.precision, bundle)  # cuda asked, none here: say so
     logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s: %(message)s")
     import uvicorn
 
@@ -157,6 +161,9 @@ def _serve(args: argparse.Namespace) -> int:
                   timeout_graceful_shutdown=30, timeout_keep_alive=5)
     print(f"yolo3d serve: {bundle.name} ({bundle.preset}, {bundle.hash}) on "
           f"http://{settings.host}:{settings.port}", file=sys.stderr, flush=True)
+    # uvicorn drains in-flight requests on SIGTERM, then re-raises the signal; a drained
+    # shutdown is a clean exit, so the re-raised signal ends the process with status 0.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     if settings.workers > 1:
         # Each worker process builds its own app, from the environment.
         for key, value in given.items():
@@ -267,6 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default=None, help="auto (default), fp32, fp16, bf16 or int8")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per session")
     p.set_defaults(func=_serve)
+
+    from client.command import add_parser as add_detect_parser
+
+    add_detect_parser(sub)
 
     p = sub.add_parser("model-info", help="parameters and multiply-accumulates per layer")
     p.add_argument("--preset", default="fast", help="paper or fast (default fast)")

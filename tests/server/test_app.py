@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 
 from model import geometry, kitti
+from model.config import Config
 from server.bundle import DEFAULT_BUNDLE, sha256
 from server.pipeline import Pipeline, PipelineResult
 from server.settings import Settings
@@ -101,7 +102,7 @@ def guarded():
 
 LIMIT_POINTS = 20_000
 LIMIT_BYTES = 1_000_000  # a KITTI frame is about 1.9 MB
-BODY_TIMEOUT_S = 3
+BODY_TIMEOUT_S = 2
 
 
 @pytest.fixture(scope="module")
@@ -175,7 +176,7 @@ def _raw_http(url: str, head: bytes, body: bytes = b"", timeout: float = 60.0) -
 def _metric(text: str, name: str, **labels) -> float:
     """The value of one sample of the Prometheus text (0 when absent: counters start at 0)."""
     want = ",".join(f'{k}="{v}"' for k, v in labels.items())
-    pattern = re.escape(name) + (r"\{" + re.escape(want) + r"\}" if labels else "") + r" (\S+)$"
+    pattern = "^" + re.escape(name) + (r"\{" + re.escape(want) + r"\}" if labels else "") + r" (\S+)$"
     m = re.search(pattern, text, re.M)
     return float(m.group(1)) if m else 0.0
 
@@ -183,6 +184,7 @@ def _metric(text: str, name: str, **labels) -> float:
 # ---- the main paths ------------------------------------------------------------------------
 
 def test_raw_and_multipart_match_the_pipeline(client, frames, pipeline):
+    assert pipeline.bundle.preset == "fast"  # the shipped default
     for f in frames.values():
         want = pipeline.detect(f.points, score_threshold=LOW)
         assert len(want.detections) >= 10  # a real comparison, not two empty lists
@@ -203,7 +205,6 @@ def test_raw_and_multipart_match_the_pipeline(client, frames, pipeline):
             assert body["model"] == {"name": pipeline.bundle.name,
                                      "preset": pipeline.config.preset,
                                      "hash": pipeline.bundle.hash, "runtime": pipeline.runtime}
-            assert pipeline.bundle.preset == "fast"
             assert all("camera" not in d and "corners" not in d for d in body["detections"])
 
 
@@ -226,10 +227,11 @@ def test_calib_gives_camera_boxes_and_kitti_lines(client, frames, pipeline):
         dets = _ok(r)["detections"]
         want = pipeline.detect(f.points, score_threshold=LOW)
         _same_detections(dets, want, pipeline)
-        boxes = np.array([[d[k] for k in ("x", "y", "z", "l", "w", "h", "yaw")] for d in dets])
-        location, dimensions, rotation_y = geometry.lidar_to_camera_boxes(boxes, f.calib)
-        labels = geometry.lidar_boxes_to_labels(boxes, [d["class"] for d in dets],
-                                                [d["score"] for d in dets], f.calib, (width, height))
+        det = want.detections  # the camera boxes of the pipeline's own boxes, computed here
+        location, dimensions, rotation_y = geometry.lidar_to_camera_boxes(det.boxes, f.calib)
+        labels = geometry.lidar_boxes_to_labels(
+            det.boxes, [pipeline.config.classes[c] for c in det.classes], det.scores, f.calib,
+            (width, height))
         for i, d in enumerate(dets):
             cam = d["camera"]
             np.testing.assert_allclose(cam["location"], location[i], rtol=0, atol=1e-6)
@@ -289,9 +291,9 @@ def test_max_detections(client, frames, pipeline):
     want = pipeline.detect(f.points, score_threshold=LOW, max_detections=3)
     assert len(got) == 3
     _same_detections(got, want, pipeline)
-    _same_detections(got[:3], pipeline.detect(f.points, score_threshold=LOW), pipeline) if False else None
-    everything = pipeline.detect(f.points, score_threshold=LOW)
-    np.testing.assert_allclose(want.detections.boxes, everything.detections.boxes[:3], atol=0)
+    everything = _ok(client.post("/v1/detect", params={"score_threshold": LOW}, content=f.bin,
+                                 headers=OCTET))["detections"]
+    assert len(everything) > 3 and got == everything[:3]  # the best three
 
 
 def test_corners(client, frames, pipeline):
@@ -422,8 +424,7 @@ def test_model_endpoint(client, pipeline):
     info = _ok(client.get("/v1/model"))
     manifest = json.loads((DEFAULT_BUNDLE / "model.json").read_text())
     assert info["manifest"] == manifest
-    assert info["manifest"]["config"] == pipeline.config.to_dict() or \
-        info["manifest"]["config"]["preset"] == "fast"
+    assert Config.from_dict(info["manifest"]["config"]) == pipeline.config
     for precision, graphs in info["manifest"]["graphs"].items():
         for graph in ("vfe", "3dnet"):
             entry = graphs[graph]
@@ -708,5 +709,4 @@ def test_no_request_got_a_500():
     assert STATUSES and 500 not in STATUSES, Counter(STATUSES)
     for url in SERVERS:
         text = httpx.get(f"{url}/metrics", timeout=10).text
-        assert 'status="500"' not in text, url
-        assert not re.search(r'status="5\d\d"', text.replace('status="503"', "")), url
+        assert not re.search(r'status="5(?!03)\d\d"', text), (url, text)

@@ -1,0 +1,349 @@
+"""`yolo3d detect FILE.bin [FILE ...] --url URL`: point clouds to a running yolo3d server.
+
+The yolo3d CLI registers it with `add_parser(subparsers)`; `run(args)` does the work and returns
+the exit status: 0 done, 2 the user's mistake (a missing file, a request the server refuses with
+a 4xx, a server that cannot be reached), 1 the server failed (5xx, an answer not in the wire
+format). Either failure is one line on stderr, `yolo3d detect: error: ...`, never a traceback.
+
+Output goes to stdout (table, JSON or KITTI result lines); progress and "wrote ..." lines go to
+stderr, so `yolo3d detect ... --format json > out.json` stays parseable.
+
+The SDK (httpx, pydantic) is imported when the command runs, not when it is registered: the
+`yolo3d` CLI builds every subcommand's parser, and a base install has neither package.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from client.sdk import Yolo3DClient
+    from server.schemas import Detection, DetectResponse
+
+FORMATS = ("table", "json", "kitti")
+CLASS_COLOURS = {"Car": "#e6194b", "Pedestrian": "#4363d8", "Cyclist": "#f58231"}
+OTHER_COLOUR = "#911eb4"
+BEV_PIXEL = 0.1  # m per pixel of the rasterised point layer of --show
+
+
+class CommandError(Exception):
+    """A mistake of the user's, reported as one line with exit status 2."""
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register `detect` on the yolo3d CLI's subparsers; the parser runs `run` (args.func)."""
+    p = subparsers.add_parser(
+        "detect", help="send point clouds to a running yolo3d server and print the detections",
+        description="Send KITTI .bin point clouds to a yolo3d server (`yolo3d serve`) and print "
+                    "the detected 3D boxes as a table, JSON or KITTI result lines.")
+    p.add_argument("files", nargs="+", metavar="FILE", help="point cloud .bin files (float32 rows)")
+    p.add_argument("--url", default=None,
+                   help="the server, e.g. http://localhost:8000 (default: $YOLO3D_URL)")
+    p.add_argument("--api-key", default=None,
+                   help="the server's API key (default: $YOLO3D_API_KEY)")
+    p.add_argument("--format", choices=FORMATS, default="table",
+                   help="table (default), json (the server's answer, with the file), or kitti "
+                        "(KITTI result lines; needs --calib)")
+    p.add_argument("--calib", default=None,
+                   help="a KITTI calib file for every frame, or a folder of <frame>.txt calib "
+                        "files (KITTI's training/calib): adds camera-frame boxes")
+    p.add_argument("--out-dir", default=None,
+                   help="with --format kitti: write <frame>.txt result files here (a folder "
+                        "`yolo3d eval --pred` reads) instead of printing the lines")
+    p.add_argument("--show", default=None, metavar="OUT.png",
+                   help="draw a bird's-eye view with the boxes; several files write "
+                        "OUT_<frame>.png each")
+    p.add_argument("--score-threshold", type=float, default=None,
+                   help="keep boxes scoring at least this, 0..1 (default: the model's)")
+    p.add_argument("--nms-iou", type=float, default=None,
+                   help="NMS overlap, (0, 1] (default: the model's)")
+    p.add_argument("--classes", default=None, help="only these classes, e.g. Car,Cyclist")
+    p.add_argument("--max-detections", type=int, default=None,
+                   help="at most this many boxes per frame")
+    p.add_argument("--point-dims", type=int, default=None,
+                   help="float32 columns per point in the files (default 4, KITTI's)")
+    p.add_argument("--reflectance-scale", type=float, default=None,
+                   help="the sensor's full-scale reflectance: 255 for 0..255 (default 1)")
+    p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
+                   help="camera image size for the 2D boxes of --calib (default 1242 375)")
+    p.add_argument("--corners", action="store_true",
+                   help="with --format json: each box's 8 corners")
+    p.add_argument("--concurrency", type=int, default=4, help="requests in flight (default 4)")
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds per attempt (default 30)")
+    p.add_argument("--retries", type=int, default=3,
+                   help="extra attempts when the server is unreachable or busy (default 3)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """The `detect` command -> exit status (see the module's docstring)."""
+    try:
+        from client.sdk import Yolo3DConnectionError, Yolo3DError, Yolo3DHTTPError
+    except ImportError as e:
+        return _fail(f"the client needs httpx and pydantic ({e.name} is missing): "
+                     "pip install httpx pydantic", 2)
+    try:
+        return _run(args)
+    except BrokenPipeError:
+        # The output was piped into `head` and the reader left: nobody's mistake.
+        sys.stderr.close()
+        return 0
+    except (CommandError, OSError, ValueError, Yolo3DConnectionError) as e:
+        # OSError: a file that cannot be read or written (a missing --show folder's parent
+        # is created, an unwritable one is the user's to fix).
+        return _fail(str(e), 2)
+    except Yolo3DHTTPError as e:
+        where = f"{args.files[e.item]}: " if e.item is not None else (
+            f"{args.files[0]}: " if len(args.files) == 1 else "")
+        if e.is_client_error:
+            return _fail(f"{where}the server refused the request (HTTP {e.status}): {e.detail}", 2)
+        return _fail(f"{where}the server failed (HTTP {e.status}): {e.detail}", 1)
+    except Yolo3DError as e:
+        return _fail(str(e), 1)
+
+
+def _fail(message: str, status: int) -> int:
+    print(f"yolo3d detect: error: {message}", file=sys.stderr)
+    return status
+
+
+def _run(args: argparse.Namespace) -> int:
+    url = args.url or os.environ.get("YOLO3D_URL")
+    if not url:
+        raise CommandError("no server given: pass --url URL (or set YOLO3D_URL)")
+    api_key = args.api_key or os.environ.get("YOLO3D_API_KEY") or None
+    files = [Path(f) for f in args.files]
+    for f in files:
+        if not f.is_file():
+            raise CommandError(f"no such file: {f}")
+    if args.format == "kitti" and not args.calib:
+        raise CommandError("--format kitti needs --calib: KITTI result lines are boxes in the "
+                           "camera frame, which only the calib relates to the LiDAR's")
+    if args.out_dir and args.format != "kitti":
+        raise CommandError("--out-dir writes KITTI result files: use it with --format kitti")
+    if args.concurrency < 1:
+        raise CommandError(f"--concurrency must be >= 1, got {args.concurrency}")
+    if (args.show or args.out_dir) and len(files) > 1:
+        stems = [f.stem for f in files]
+        repeated = sorted({s for s in stems if stems.count(s) > 1})
+        if repeated:
+            raise CommandError(f"several files are named {repeated[0]}: their "
+                               f"{'pictures' if args.show else 'result files'} would "
+                               "overwrite each other")
+    calibs = _calibs(args.calib, files)
+    shows = _show_paths(args.show, files)
+
+    options = dict(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
+                   classes=args.classes, max_detections=args.max_detections,
+                   point_dims=args.point_dims, reflectance_scale=args.reflectance_scale,
+                   corners=args.corners)
+    if args.image_size:
+        options.update(image_width=args.image_size[0], image_height=args.image_size[1])
+
+    from client.sdk import Yolo3DClient
+
+    with Yolo3DClient(url, timeout=args.timeout, retries=args.retries, api_key=api_key) as client:
+        progress, close_bar = _progress_bar(len(files))
+        try:
+            results = client.detect_many(files, concurrency=args.concurrency, calib=calibs,
+                                         progress=progress, **options)
+        finally:
+            close_bar()
+        ranges = _model_ranges(client) if shows else None
+
+    if args.format == "table":
+        print("\n\n".join(format_table(f, r) for f, r in zip(files, results)))
+    elif args.format == "json":
+        objs = [{"file": str(f), **r.model_dump(mode="json", by_alias=True)}
+                for f, r in zip(files, results)]
+        print(json.dumps(objs[0] if len(objs) == 1 else objs, indent=2))
+    else:
+        _write_kitti(files, results, Path(args.out_dir) if args.out_dir else None)
+
+    for f, r, out in zip(files, results, shows):
+        points = _read_points(f, args.point_dims or 4)
+        render_bev(points, r.detections, out, ranges, title=f"{f.name}: {len(points)} points, "
+                                                            f"{len(r.detections)} detections")
+        print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def _calibs(calib: str | None, files: list[Path]) -> list[Path | None]:
+    """--calib (a file for all, or a folder of <stem>.txt) -> one calib path (or None) per file."""
+    if calib is None:
+        return [None] * len(files)
+    path = Path(calib)
+    if path.is_dir():
+        per_file = [path / f"{f.stem}.txt" for f in files]
+        missing = [str(c) for c in per_file if not c.is_file()]
+        if missing:
+            raise CommandError(f"--calib folder {path} has no calib for "
+                               f"{', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
+        return per_file
+    if not path.is_file():
+        raise CommandError(f"no such calib file or folder: {path}")
+    return [path] * len(files)
+
+
+def _show_paths(show: str | None, files: list[Path]) -> list[Path]:
+    """--show OUT.png -> the PNG of each file: OUT.png for one, OUT_<stem>.png for several."""
+    if show is None:
+        return []
+    out = Path(show)
+    if len(files) == 1:
+        return [out]
+    return [out.with_name(f"{out.stem}_{f.stem}{out.suffix or '.png'}") for f in files]
+
+
+def _progress_bar(total: int):
+    """-> (detect_many's progress callback or False, closer): a tqdm bar on stderr for several
+    files, shown only on a terminal so that logs and captured output stay clean."""
+    if total < 2:
+        return False, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc="detect", unit="frame", file=sys.stderr, disable=None,
+               leave=False)
+    return (lambda done, _total: bar.update(done - bar.n)), bar.close
+
+
+def format_table(file: Path, r: DetectResponse) -> str:
+    """One file's block: a header, a row per detection, a summary line."""
+    n = len(r.detections)
+    lines = [f"{file}: {n} detection{'s' if n != 1 else ''}"]
+    if n:
+        lines.append(f"  {'class':<11}{'score':>6}{'x':>9}{'y':>8}{'z':>7}"
+                     f"{'l':>7}{'w':>6}{'h':>6}{'yaw':>8}")
+        for d in r.detections:
+            lines.append(f"  {d.cls:<11}{d.score:>6.3f}{d.x:>9.2f}{d.y:>8.2f}{d.z:>7.2f}"
+                         f"{d.l:>7.2f}{d.w:>6.2f}{d.h:>6.2f}{d.yaw:>8.3f}")
+    p = r.points
+    lines.append(f"  points {p.received} received, {p.kept} kept, {p.dropped_invalid} dropped "
+                 f"(NaN/Inf), {p.received - p.kept - p.dropped_invalid} out of range; "
+                 f"{r.voxels} voxels; {r.timings_ms.total:.1f} ms "
+                 f"({r.model.name}, {r.model.runtime})")
+    return "\n".join(lines)
+
+
+def kitti_lines(r: DetectResponse) -> list[str]:
+    """The KITTI result lines of a response to a request with a calib."""
+    from client.sdk import Yolo3DError
+
+    lines = []
+    for d in r.detections:
+        if d.camera is None:
+            raise Yolo3DError("the server's answer has no camera box for a detection although "
+                              "a calib was sent")
+        lines.append(d.camera.kitti_line)
+    return lines
+
+
+def _write_kitti(files: list[Path], results: list[DetectResponse], out_dir: Path | None) -> None:
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for f, r in zip(files, results):
+            lines = kitti_lines(r)
+            target = out_dir / f"{f.stem}.txt"
+            target.write_text("".join(line + "\n" for line in lines))
+            print(f"wrote {target} ({len(lines)} objects)", file=sys.stderr)
+        return
+    for i, (f, r) in enumerate(zip(files, results)):
+        if len(files) > 1:  # as `head` separates files, so the blocks can be split again
+            print(f"{'' if i == 0 else chr(10)}==> {f} <==")
+        for line in kitti_lines(r):
+            print(line)
+
+
+def _read_points(path: Path, point_dims: int) -> np.ndarray:
+    """A .bin -> points (N, point_dims) float32 (the server accepted it, so it divides)."""
+    return np.fromfile(path, dtype="<f4").reshape(-1, point_dims)
+
+
+def _model_ranges(client: Yolo3DClient) -> dict[str, tuple[float, float]] | None:
+    """The served model's x/y/z ranges from /v1/model's manifest, or None if it has none."""
+    config = client.model_info().get("manifest", {}).get("config", {})
+    try:
+        return {k: (float(config[k][0]), float(config[k][1]))
+                for k in ("x_range", "y_range", "z_range")}
+    except (KeyError, TypeError, IndexError, ValueError):
+        return None
+
+
+def _ranges_from_points(points: np.ndarray) -> dict[str, tuple[float, float]]:
+    """A view around the bulk of the cloud (2nd..98th percentile), for a model without ranges."""
+    xyz = points[np.isfinite(points[:, :3]).all(axis=1), :3]
+    if len(xyz) == 0:
+        return {"x_range": (0.0, 70.0), "y_range": (-40.0, 40.0), "z_range": (-3.0, 1.0)}
+    lo, hi = np.percentile(xyz, 2, axis=0), np.percentile(xyz, 98, axis=0)
+    return {k: (float(lo[i]), float(max(hi[i], lo[i] + 1.0)))
+            for i, k in enumerate(("x_range", "y_range", "z_range"))}
+
+
+def bev_corners(d: Detection) -> np.ndarray:
+    """A detection -> its footprint (4, 2) x, y: front-left, front-right, rear-right, rear-left."""
+    c, s = np.cos(d.yaw), np.sin(d.yaw)
+    local = np.array([[d.l / 2, d.w / 2], [d.l / 2, -d.w / 2],
+                      [-d.l / 2, -d.w / 2], [-d.l / 2, d.w / 2]])
+    return local @ np.array([[c, s], [-s, c]]) + [d.x, d.y]
+
+
+def render_bev(points: np.ndarray, detections: list[Detection], out: Path,
+               ranges: dict[str, tuple[float, float]] | None = None,
+               title: str | None = None) -> Path:
+    """points (N, >=3) LiDAR frame + detections -> a bird's-eye-view PNG at `out`.
+
+    x (forward) points up, y (left) to the left, as seen from above. Points are grey, darker
+    the higher (the highest point of each 0.1 m pixel); each box is its rotated footprint with
+    a tick from the centre to the front, so a box facing the wrong way shows."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # no display needed; --show writes a file
+    import matplotlib.pyplot as plt
+
+    ranges = ranges or _ranges_from_points(points)
+    (x0, x1), (y0, y1), (z0, z1) = ranges["x_range"], ranges["y_range"], ranges["z_range"]
+    pts = np.asarray(points, dtype=np.float64)
+    pts = pts[np.isfinite(pts[:, :3]).all(axis=1)]
+    h, w = max(round((x1 - x0) / BEV_PIXEL), 1), max(round((y1 - y0) / BEV_PIXEL), 1)
+    row = np.floor((x1 - pts[:, 0]) / BEV_PIXEL).astype(np.int64)
+    col = np.floor((y1 - pts[:, 1]) / BEV_PIXEL).astype(np.int64)
+    ok = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    height = np.clip((pts[ok, 2] - z0) / max(z1 - z0, 1e-6), 0.0, 1.0)
+    img = np.full(h * w, -np.inf)
+    np.maximum.at(img, row[ok] * w + col[ok], height)
+    img[np.isinf(img)] = np.nan
+
+    fig, ax = plt.subplots(figsize=(7, 6.6), dpi=130)
+    ax.set_facecolor("white")
+    # vmin below 0 keeps the lowest points a visible light grey rather than white.
+    ax.imshow(img.reshape(h, w), cmap="Greys", vmin=-0.35, vmax=1.0, interpolation="nearest",
+              extent=(y1, y0, x0, x1))
+    for d in detections:
+        colour = CLASS_COLOURS.get(d.cls, OTHER_COLOUR)
+        c = bev_corners(d)
+        ring = np.vstack([c, c[:1]])
+        ax.plot(ring[:, 1], ring[:, 0], color=colour, lw=1.2)
+        front = (c[0] + c[1]) / 2
+        ax.plot([d.y, front[1]], [d.x, front[0]], color=colour, lw=1.2)
+        ax.text(c[:, 1].max(), c[:, 0].max() + 0.8, f"{d.cls} {d.score:.2f}", color=colour,
+                fontsize=6, ha="left", va="bottom", clip_on=True)
+    ax.set_xlim(y1, y0)
+    ax.set_ylim(x0, x1)
+    ax.set_xlabel("y (m, left +)")
+    ax.set_ylabel("x (m, forward)")
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title, fontsize=9)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
