@@ -23,7 +23,7 @@ from onnx import TensorProto, helper
 from model.config import Config
 from model.networks import Yolo3D
 
-OPSET = 17  # 16+ for ScatterND's reduction='add'
+OPSET = 18  # ScatterND 'add' (16+), ScatterElements 'max' and Split's num_outputs (18)
 
 
 class _VFEGraph(torch.nn.Module):
@@ -82,51 +82,64 @@ def _sparse_first_conv(net: onnx.ModelProto, config: Config) -> onnx.ModelProto:
     # A voxel at (y, x) reaches output (y - ky + p, x - kx + p) through tap (ky, kx); in the
     # map padded by p that is (y - ky + 2p, x - kx + 2p), always inside it.
     taps = [(ky, kx) for ky in range(k) for kx in range(k)]
-    wmat = np.stack([weight[:, :, ky, kx].T for ky, kx in taps], axis=1).reshape(cd, k * k * f)
+    # rows: BEV channel c*D + z (the grid's layout) reordered to z*C + c (the stack's)
+    wmat = np.stack([weight[:, :, ky, kx].T for ky, kx in taps], axis=1).reshape(c, d, k * k * f)
+    wmat = wmat.transpose(1, 0, 2).reshape(cd, k * k * f)
     out = conv.output[0]
     nodes = [
         helper.make_node("Cast", ["coords"], ["coords64"], to=TensorProto.INT64),
-        helper.make_node("Split", ["coords64"], ["z2", "y2", "x2"], axis=1, num_outputs=3)
-        if OPSET >= 18 else
-        helper.make_node("Split", ["coords64", "ones3"], ["z2", "y2", "x2"], axis=1),  # (N, 1) each
+        helper.make_node("Split", ["coords64"], ["z2", "y2", "x2"], axis=1, num_outputs=3),
         # The voxels of one (y, x) column, at different heights, share their patches' targets:
         # sum them per column first, so every later scatter writes each place once (threads
         # split a scatter's updates, and two updates of one place would race).
         helper.make_node("Mul", ["y2", "width"], ["row_start"]),
         helper.make_node("Add", ["row_start", "x2"], ["col2"]),
         helper.make_node("Reshape", ["col2", "flat"], ["col"]),  # (N,)
-        helper.make_node("Unique", ["col"], ["columns", "first", "column_of", "count"], sorted=1),
-        helper.make_node("Shape", ["columns"], ["m"]),  # (1,): M columns
-        helper.make_node("Concat", ["m", "cd"], ["stack_shape"], axis=0),
+        # Number the columns without sorting: every voxel writes its index into a map of
+        # the H*W cells (the largest index wins, a defined reduction); the winner of each
+        # column is its representative, and representatives are numbered in order.
+        helper.make_node("Shape", ["col"], ["n1"]),
+        helper.make_node("Squeeze", ["n1"], ["n"]),
+        helper.make_node("Range", ["zero_i", "n", "one_s"], ["ids"]),  # (N,) 0..N-1
+        helper.make_node("ConstantOfShape", ["cells"], ["owner0"],
+                         value=helper.make_tensor("minus1", TensorProto.INT64, [1], [-1])),
+        helper.make_node("ScatterElements", ["owner0", "col", "ids"], ["owner"], axis=0,
+                         reduction="max"),  # (H*W,)
+        helper.make_node("Gather", ["owner", "col"], ["rep"], axis=0),  # (N,)
+        helper.make_node("Equal", ["rep", "ids"], ["is_rep"]),
+        helper.make_node("Cast", ["is_rep"], ["is_rep_i"], to=TensorProto.INT64),
+        helper.make_node("CumSum", ["is_rep_i", "zero_i"], ["rank1"]),
+        helper.make_node("Sub", ["rank1", "one_s"], ["rank"]),
+        helper.make_node("Gather", ["rank", "rep"], ["column_of"], axis=0),  # (N,) in 0..M-1
+        helper.make_node("Concat", ["y2", "x2"], ["yx"], axis=1),  # (N, 2)
+        helper.make_node("Compress", ["yx", "is_rep"], ["col_yx"], axis=0),  # (M, 2)
+        helper.make_node("Shape", ["col_yx"], ["m2"]),
+        helper.make_node("Slice", ["m2", "zero_1", "one_1"], ["m"]),  # (1,): M columns
+        helper.make_node("Concat", ["m", "d_c"], ["stack_shape"], axis=0),
         helper.make_node("ConstantOfShape", ["stack_shape"], ["stack0"],
                          value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
-        # feature c of a voxel at height z goes to row `its column`, channel c*D + z: no two
-        # voxels share a place, so no reduction is needed
+        # a voxel's C features go to (its column, its height): no two voxels share a place,
+        # so no reduction is needed, and each update is a whole C-vector
         helper.make_node("Unsqueeze", ["column_of", "axis1"], ["row2"]),  # (N, 1)
-        helper.make_node("Mul", ["z2", "one_i"], ["z_col"]),
-        helper.make_node("Add", ["z_col", "channel_base"], ["chan"]),  # (N, C): c*D + z
-        helper.make_node("Expand", ["row2", "n_by_c_shape"], ["rows"]),  # (N, C)
-        helper.make_node("Unsqueeze", ["rows", "axis2"], ["rows3"]),
-        helper.make_node("Unsqueeze", ["chan", "axis2"], ["chan3"]),
-        helper.make_node("Concat", ["rows3", "chan3"], ["where3"], axis=2),  # (N, C, 2)
-        helper.make_node("ScatterND", ["stack0", "where3", "features"], ["stack"]),  # (M, C*D)
+        helper.make_node("Concat", ["row2", "z2"], ["where"], axis=1),  # (N, 2)
+        helper.make_node("ScatterND", ["stack0", "where", "features"], ["stack3"]),  # (M, D, C)
+        helper.make_node("Reshape", ["stack3", "m_by_dc"], ["stack"]),  # (M, D*C): z*C + c
         helper.make_node("MatMul", ["stack", "w_taps"], ["patches2d"]),  # (M, k*k*F)
         helper.make_node("Reshape", ["patches2d", "m_by_kk_by_f"], ["patches"]),  # (M, k*k, F)
-        helper.make_node("Div", ["columns", "width1"], ["col_y"]),
-        helper.make_node("Mod", ["columns", "width1"], ["col_x"]),
-        helper.make_node("Unsqueeze", ["col_y", "axis1"], ["col_y2"]),
-        helper.make_node("Unsqueeze", ["col_x", "axis1"], ["col_x2"]),
-        helper.make_node("Concat", ["col_y2", "col_x2"], ["col_yx"], axis=1),  # (M, 2)
         helper.make_node("ConstantOfShape", ["padded_shape"], ["summed_0"],
                          value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
     ]
     for t, (ky, kx) in enumerate(taps):
-        # one scatter per tap: within a tap, distinct columns reach distinct places
+        # One scatter per tap: within a tap, distinct columns reach distinct places, so
+        # "add into" is a plain read (GatherND), add and write (ScatterND without reduction),
+        # which every runtime implements (OpenVINO has no ScatterND 'add').
         nodes += [
             helper.make_node("Add", ["col_yx", f"tap_{t}"], [f"where_{t}"]),  # (M, 2)
             helper.make_node("Gather", ["patches", f"t_{t}"], [f"patch_{t}"], axis=1),  # (M, F)
-            helper.make_node("ScatterND", [f"summed_{t}", f"where_{t}", f"patch_{t}"],
-                             [f"summed_{t + 1}"], reduction="add"),
+            helper.make_node("GatherND", [f"summed_{t}", f"where_{t}"], [f"before_{t}"]),
+            helper.make_node("Add", [f"before_{t}", f"patch_{t}"], [f"after_{t}"]),
+            helper.make_node("ScatterND", [f"summed_{t}", f"where_{t}", f"after_{t}"],
+                             [f"summed_{t + 1}"]),
         ]
     nodes += [
         helper.make_node("Slice", [f"summed_{len(taps)}", "crop_start", "crop_end", "crop_axes"],
@@ -136,17 +149,17 @@ def _sparse_first_conv(net: onnx.ModelProto, config: Config) -> onnx.ModelProto:
         helper.make_node("Add", ["nchw", "first_bias"], [out]),
     ]
     new_inits = [
-        helper.make_tensor("ones3", TensorProto.INT64, [3], [1, 1, 1]),
         helper.make_tensor("width", TensorProto.INT64, [1, 1], [w]),
-        helper.make_tensor("width1", TensorProto.INT64, [1], [w]),
-        helper.make_tensor("one_i", TensorProto.INT64, [1, 1], [1]),
+        helper.make_tensor("zero_i", TensorProto.INT64, [], [0]),
+        helper.make_tensor("one_s", TensorProto.INT64, [], [1]),
+        helper.make_tensor("zero_1", TensorProto.INT64, [1], [0]),
+        helper.make_tensor("one_1", TensorProto.INT64, [1], [1]),
+        helper.make_tensor("cells", TensorProto.INT64, [1], [h * w]),
         helper.make_tensor("flat", TensorProto.INT64, [1], [-1]),
-        helper.make_tensor("cd", TensorProto.INT64, [1], [cd]),
+        helper.make_tensor("d_c", TensorProto.INT64, [2], [d, c]),
+        helper.make_tensor("m_by_dc", TensorProto.INT64, [2], [-1, cd]),
         helper.make_tensor("axis0", TensorProto.INT64, [1], [0]),
         helper.make_tensor("axis1", TensorProto.INT64, [1], [1]),
-        helper.make_tensor("axis2", TensorProto.INT64, [1], [2]),
-        onnx.numpy_helper.from_array((np.arange(c, dtype=np.int64) * d)[None], "channel_base"),
-        helper.make_tensor("n_by_c_shape", TensorProto.INT64, [2], [1, c]),
         onnx.numpy_helper.from_array(wmat.astype(np.float32), "w_taps"),
         helper.make_tensor("m_by_kk_by_f", TensorProto.INT64, [3], [-1, k * k, f]),
         helper.make_tensor("padded_shape", TensorProto.INT64, [3], [h + 2 * p, w + 2 * p, f]),
@@ -159,6 +172,8 @@ def _sparse_first_conv(net: onnx.ModelProto, config: Config) -> onnx.ModelProto:
         new_inits += [onnx.numpy_helper.from_array(np.array([[2 * p - ky, 2 * p - kx]], np.int64),
                                                    f"tap_{t}"),
                       helper.make_tensor(f"t_{t}", TensorProto.INT64, [], [t])]
+    for i, node in enumerate(nodes):  # named, so that profiles show what the front costs
+        node.name = f"sparse_front/{i:02d}_{node.op_type}"
     body = [n for n in g.node if n is not conv]
     used = {name for n in body for name in n.input}
     kept_inits = [t for t in g.initializer if t.name in used]
