@@ -26,26 +26,101 @@ from model.networks import Yolo3D
 OPSET = 18  # ScatterND 'add' (16+), ScatterElements 'max' and Split's num_outputs (18)
 
 
-class _VFEGraph(torch.nn.Module):
-    def __init__(self, model: Yolo3D):
-        super().__init__()
-        self.fln = model.fln
-
-    def forward(self, voxels: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
-        return self.fln(voxels, num_points)
+def _folded(layer) -> tuple[np.ndarray, np.ndarray]:
+    """A MaskedLinearBN in eval mode -> (W (in, out), b (out,)): BatchNorm folded into the
+    linear map, so the layer is relu(x @ W + b)."""
+    bn = layer.bn
+    scale = (bn.weight / torch.sqrt(bn.running_var + bn.eps)).detach().numpy()
+    w = layer.linear.weight.detach().numpy().T * scale[None, :]
+    b = (bn.bias - bn.running_mean * bn.weight / torch.sqrt(bn.running_var + bn.eps))
+    return w.astype(np.float32), b.detach().numpy().astype(np.float32)
 
 
 def export_vfe(model: Yolo3D, path: Path) -> None:
-    """The FLN as vfe.onnx (eval mode, BatchNorm folded by the exporter)."""
+    """The FLN as vfe.onnx, computed on the real points only.
+
+    A voxel holds T slots and on a KITTI frame about 4 of `fast`'s 16 are real, so the graph
+    first gathers the real points (NonZero of the slot mask) and runs every per-point layer on
+    them: a quarter of the rows of the padded tensor. Each max over a voxel's points is a
+    ScatterElements 'max' into a zero (N, width) map (the values are ReLU outputs, >= 0, and
+    every voxel has a point), and a VFE's pooled half reaches its points by a Gather. The
+    linear layers are BatchNorm-folded; the concatenation [point, pooled] is never built:
+    [x, p] @ W = x @ W_x + p @ W_p, the second term once per voxel (as networks.MaskedLinearBN)."""
     cfg = model.config
-    voxels = torch.zeros(4, cfg.max_points_per_voxel, cfg.point_features)
-    num_points = torch.ones(4, dtype=torch.int32)
-    torch.onnx.export(_VFEGraph(model).eval(), (voxels, num_points), str(path),
-                      opset_version=OPSET, input_names=["voxels", "num_points"],
-                      output_names=["features"],
-                      dynamic_axes={"voxels": {0: "N"}, "num_points": {0: "N"},
-                                    "features": {0: "N"}},
-                      dynamo=False)
+    fln = model.fln.eval()
+    t = cfg.max_points_per_voxel
+    inits = [
+        onnx.numpy_helper.from_array(np.arange(t, dtype=np.int64)[None], "slots"),
+        helper.make_tensor("axis1", TensorProto.INT64, [1], [1]),
+        helper.make_tensor("flat", TensorProto.INT64, [1], [-1]),
+        helper.make_tensor("rows_by_feat", TensorProto.INT64, [2], [-1, cfg.point_features]),
+        helper.make_tensor("t_slots", TensorProto.INT64, [], [t]),
+    ]
+    nodes = [
+        helper.make_node("Cast", ["num_points"], ["num64"], to=TensorProto.INT64),
+        helper.make_node("Unsqueeze", ["num64", "axis1"], ["num_col"]),  # (N, 1)
+        helper.make_node("Less", ["slots", "num_col"], ["mask"]),  # (N, T)
+        helper.make_node("Reshape", ["mask", "flat"], ["mask_flat"]),
+        helper.make_node("NonZero", ["mask_flat"], ["where2"]),  # (1, P)
+        helper.make_node("Reshape", ["where2", "flat"], ["where"]),  # (P,)
+        helper.make_node("Reshape", ["voxels", "rows_by_feat"], ["slots_flat"]),  # (N*T, 7)
+        helper.make_node("Gather", ["slots_flat", "where"], ["x0"], axis=0),  # (P, 7)
+        helper.make_node("Div", ["where", "t_slots"], ["voxel_of"]),  # (P,)
+        helper.make_node("Unsqueeze", ["voxel_of", "axis1"], ["voxel_col"]),  # (P, 1)
+        helper.make_node("Shape", ["num_points"], ["n1"]),
+    ]
+
+    def linear(name: str, x: str, layer, pooled: str | None) -> str:
+        w, b = _folded(layer)
+        if pooled is None:
+            inits.extend([onnx.numpy_helper.from_array(w, f"{name}_w"),
+                          onnx.numpy_helper.from_array(b, f"{name}_b")])
+            nodes.append(helper.make_node("MatMul", [x, f"{name}_w"], [f"{name}_xw"]))
+        else:
+            k = w.shape[0] // 2  # input = [point half, pooled half], equal widths
+            inits.extend([onnx.numpy_helper.from_array(w[:k], f"{name}_wx"),
+                          onnx.numpy_helper.from_array(w[k:], f"{name}_wp"),
+                          onnx.numpy_helper.from_array(b, f"{name}_b")])
+            nodes.extend([
+                helper.make_node("MatMul", [x, f"{name}_wx"], [f"{name}_pt"]),  # (P, out)
+                helper.make_node("MatMul", [pooled, f"{name}_wp"], [f"{name}_vox"]),  # (N, out)
+                helper.make_node("Gather", [f"{name}_vox", "voxel_of"], [f"{name}_back"], axis=0),
+                helper.make_node("Add", [f"{name}_pt", f"{name}_back"], [f"{name}_xw"]),
+            ])
+        nodes.extend([helper.make_node("Add", [f"{name}_xw", f"{name}_b"], [f"{name}_pre"]),
+                      helper.make_node("Relu", [f"{name}_pre"], [f"{name}_out"])])
+        return f"{name}_out"
+
+    def max_per_voxel(name: str, x: str, width: int, out: str | None = None) -> str:
+        inits.append(helper.make_tensor(f"{name}_width", TensorProto.INT64, [1], [width]))
+        nodes.extend([
+            helper.make_node("Concat", ["n1", f"{name}_width"], [f"{name}_shape"], axis=0),
+            helper.make_node("ConstantOfShape", [f"{name}_shape"], [f"{name}_zeros"],
+                             value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
+            helper.make_node("Shape", [x], [f"{name}_pshape"]),
+            helper.make_node("Expand", ["voxel_col", f"{name}_pshape"], [f"{name}_idx"]),
+            helper.make_node("ScatterElements", [f"{name}_zeros", f"{name}_idx", x],
+                             [out or f"{name}_max"], axis=0, reduction="max"),
+        ])
+        return out or f"{name}_max"
+
+    x, pooled = "x0", None
+    for i, vfe in enumerate(fln.vfes):
+        x = linear(f"vfe{i}", x, vfe.fc, pooled)
+        pooled = max_per_voxel(f"vfe{i}", x, vfe.fc.linear.out_features)
+    x = linear("fc", x, fln.fc, pooled)
+    max_per_voxel("fc", x, cfg.fln_out, out="features")
+    for i, node in enumerate(nodes):
+        node.name = f"vfe/{i:02d}_{node.op_type}"
+    graph = helper.make_graph(
+        nodes, "vfe",
+        [helper.make_tensor_value_info("voxels", TensorProto.FLOAT, ["N", t, cfg.point_features]),
+         helper.make_tensor_value_info("num_points", TensorProto.INT32, ["N"])],
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["N", cfg.fln_out])],
+        inits)
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
+    m.ir_version = 8
+    onnx.save(m, str(path))
 
 
 def _sparse_first_conv(net: onnx.ModelProto, config: Config) -> onnx.ModelProto:
