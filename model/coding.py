@@ -99,3 +99,24 @@ def decode_head(head: np.ndarray, anchors: np.ndarray, config: Config):
     logits = x[..., BOX_CODE + 1:]
     e = np.exp(logits - logits.max(axis=-1, keepdims=True))
     return boxes, objectness, e / e.sum(axis=-1, keepdims=True)
+
+
+def decode_candidates(head: np.ndarray, anchors: np.ndarray, config: Config,
+                      score_threshold: float):
+    """As decode_head, but only for the predictors that can pass `score_threshold`
+    (objectness x best class probability): -> (boxes (M, 7), objectness (M,), probs (M, K)).
+
+    Serving needs the boxes of a few dozen predictors out of thousands; scoring first and
+    decoding the survivors skips the exp/log work of the rest. The same values as decode_head
+    for those predictors."""
+    a = config.num_anchors_per_cell
+    k = len(config.classes)
+    _, h, w = head.shape
+    x = np.asarray(head).reshape(a, 8 + k, h, w).transpose(2, 3, 0, 1).reshape(-1, 8 + k)
+    objectness = 1.0 / (1.0 + np.exp(-x[:, BOX_CODE].astype(np.float64)))
+    logits = x[:, BOX_CODE + 1:].astype(np.float64)
+    e = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    probs = e / e.sum(axis=-1, keepdims=True)
+    keep = np.flatnonzero(objectness * probs.max(axis=1) >= score_threshold)
+    boxes = decode(x[keep, :BOX_CODE], anchors.reshape(-1, 7)[keep])
+    return boxes, objectness[keep], probs[keep]

@@ -26,7 +26,7 @@ from typing import Annotated
 import numpy as np
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, Field
 from starlette.datastructures import Headers
 from starlette.formparsers import MultiPartException, MultiPartParser
@@ -215,7 +215,11 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
         timings = {"parse": parse_ms, **result.timings_ms}
         timings["total"] = (time.perf_counter() - t0) * 1e3
         service.metrics.stage_times(timings)
-        return _response(result, p, calib, q, timings)
+        # Serialised here, once: returning the model would have FastAPI validate and encode it
+        # a second time (about a millisecond per answer); response_model still documents it.
+        body = _response(result, p, calib, q, timings).model_dump_json(by_alias=True,
+                                                                        exclude_none=True)
+        return Response(body, media_type="application/json")
 
     @app.get("/v1/model", dependencies=[Depends(require_key)])
     async def model_info() -> dict:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model.coding import decode_head, make_anchors
+from model.coding import decode_candidates, make_anchors
 from model.config import Config
 from model.nms import Detections, select_detections
 from model.voxelize import Voxels, voxelize
@@ -173,7 +173,7 @@ class Pipeline:
         t2 = time.perf_counter()
         head = self._net.run(None, {"features": features, "coords": vox.coords})[0]
         t3 = time.perf_counter()
-        boxes, objectness, probs = decode_head(head[0], self.anchors, cfg)
+        boxes, objectness, probs = decode_candidates(head[0], self.anchors, cfg, score_threshold)
         det = select_detections(boxes, objectness, probs, score_threshold, nms_iou,
                                 max_detections=max_detections, classes=class_idx)
         t4 = time.perf_counter()

@@ -59,3 +59,19 @@ def test_yaw_wrapping():
         b = a.copy()
         b[6] = yaw
         assert coding.encode(b, a)[6] == pytest.approx(expect)
+
+
+def test_decode_candidates_equals_decode_head_above_the_threshold():
+    cfg = get_config("fast")
+    anchors = coding.make_anchors(cfg)
+    rng = np.random.default_rng(3)
+    head = rng.normal(0, 1.5, (cfg.head_channels, *cfg.output_grid)).astype(np.float32)
+    boxes, obj, probs = coding.decode_head(head, anchors, cfg)
+    score = (obj * probs.max(axis=-1)).reshape(-1)
+    for thr in (0.0, 0.3, 0.6, 1.1):
+        b, o, p = coding.decode_candidates(head, anchors, cfg, thr)
+        want = score >= thr
+        assert len(b) == want.sum()
+        np.testing.assert_allclose(b, boxes.reshape(-1, 7)[want], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(o, obj.reshape(-1)[want], rtol=1e-6)
+        np.testing.assert_allclose(p, probs.reshape(-1, len(cfg.classes))[want], rtol=1e-6)
