@@ -15,6 +15,7 @@ Runtimes (`provider`):
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ from server.bundle import Bundle, BundleError, load_bundle
 PROVIDERS = ("auto", "cuda", "openvino", "cpu")
 PRECISIONS = ("auto", "fp32", "fp16", "bf16", "int8")
 STAGES = ("voxelize", "vfe", "3dnet", "decode_nms")
+log = logging.getLogger("yolo3d.pipeline")
 _ORT_NAME = {"cuda": "CUDAExecutionProvider", "openvino": "OpenVINOExecutionProvider",
              "cpu": "CPUExecutionProvider"}
 
@@ -48,9 +50,11 @@ class PipelineResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
-def resolve_runtime(provider: str, precision: str, bundle: Bundle,
-                    available: list[str] | None = None) -> tuple[str, str]:
-    """(provider, precision) as requested -> the concrete pair to run, or RuntimeUnavailable."""
+def runtime_candidates(provider: str, precision: str, bundle: Bundle,
+                       available: list[str] | None = None) -> list[tuple[str, str]]:
+    """(provider, precision) as requested -> the concrete pairs to try, best first: one for an
+    explicit provider, every available one for "auto" (so an onnxruntime-gpu build on a machine
+    without a GPU still serves, on the CPU). RuntimeUnavailable when none fits."""
     import onnxruntime as ort
 
     if provider not in PROVIDERS:
@@ -59,19 +63,34 @@ def resolve_runtime(provider: str, precision: str, bundle: Bundle,
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     available = list(available if available is not None else ort.get_available_providers())
     if provider == "auto":
-        provider = next(p for p in ("cuda", "openvino", "cpu") if _ORT_NAME[p] in available)
+        providers = [p for p in ("cuda", "openvino", "cpu") if _ORT_NAME[p] in available]
     elif _ORT_NAME[provider] not in available:
         raise RuntimeUnavailable(f"{_ORT_NAME[provider]} is not in this onnxruntime build "
                                  f"(available: {', '.join(available)})")
-    if precision == "auto":
-        precision = {"cuda": "fp16" if "fp16" in bundle.precisions else "fp32",
-                     "openvino": "bf16", "cpu": "fp32"}[provider]
-    if precision == "bf16" and provider != "openvino":
-        raise RuntimeUnavailable("bf16 runs on the OpenVINO EP only (install onnxruntime-openvino)")
-    if precision in ("fp16", "int8") and precision not in bundle.precisions:
-        raise RuntimeUnavailable(f"bundle {bundle.name} has no {precision} graphs "
-                                 f"(it has {', '.join(bundle.precisions)})")
-    return provider, precision
+    else:
+        providers = [provider]
+    pairs, refusals = [], []
+    for prov in providers:
+        prec = precision
+        if prec == "auto":
+            prec = {"cuda": "fp16" if "fp16" in bundle.precisions else "fp32",
+                    "openvino": "bf16", "cpu": "fp32"}[prov]
+        if prec == "bf16" and prov != "openvino":
+            refusals.append("bf16 runs on the OpenVINO EP only (install onnxruntime-openvino)")
+        elif prec in ("fp16", "int8") and prec not in bundle.precisions:
+            refusals.append(f"bundle {bundle.name} has no {prec} graphs "
+                            f"(it has {', '.join(bundle.precisions)})")
+        else:
+            pairs.append((prov, prec))
+    if not pairs:
+        raise RuntimeUnavailable(refusals[0])
+    return pairs
+
+
+def resolve_runtime(provider: str, precision: str, bundle: Bundle,
+                    available: list[str] | None = None) -> tuple[str, str]:
+    """The (provider, precision) to try first; see runtime_candidates."""
+    return runtime_candidates(provider, precision, bundle, available)[0]
 
 
 def _session(path, provider: str, precision: str, threads: int | None):
@@ -112,13 +131,25 @@ class Pipeline:
                  precision: str = "auto", threads: int | None = None):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.config: Config = self.bundle.config
-        self.provider, self.precision = resolve_runtime(provider, precision, self.bundle)
-        graph_precision = "fp32" if self.precision == "bf16" else self.precision
-        self.graph_files = {g: self.bundle.graph(graph_precision, g) for g in ("vfe", "3dnet")}
-        self._vfe = _session(self.graph_files["vfe"], self.provider, self.precision, threads)
-        self._net = _session(self.graph_files["3dnet"], self.provider, self.precision, threads)
+        candidates = runtime_candidates(provider, precision, self.bundle)
+        for i, (prov, prec) in enumerate(candidates):
+            try:
+                self._open(prov, prec, threads)
+                break
+            except RuntimeUnavailable as e:
+                if i == len(candidates) - 1:
+                    raise
+                log.warning("%s; trying %s next", e, _ORT_NAME[candidates[i + 1][0]])
         self._check_metadata()
         self.anchors = make_anchors(self.config)
+
+    def _open(self, provider: str, precision: str, threads: int | None) -> None:
+        graph_precision = "fp32" if precision == "bf16" else precision
+        files = {g: self.bundle.graph(graph_precision, g) for g in ("vfe", "3dnet")}
+        vfe = _session(files["vfe"], provider, precision, threads)
+        net = _session(files["3dnet"], provider, precision, threads)
+        self.provider, self.precision, self.graph_files = provider, precision, files
+        self._vfe, self._net = vfe, net
 
     def _check_metadata(self) -> None:
         """The config inside each graph must be the manifest's: a graph from another export

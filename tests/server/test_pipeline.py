@@ -7,7 +7,7 @@ import pytest
 from model import kitti
 from model.results import detections_to_labels
 from server.bundle import load_bundle
-from server.pipeline import Pipeline, RuntimeUnavailable, resolve_runtime
+from server.pipeline import Pipeline, RuntimeUnavailable, resolve_runtime, runtime_candidates
 from tests.conftest import SAMPLE_IDS
 from yolo3d.cli import main
 
@@ -120,3 +120,24 @@ def test_predict_command_writes_what_the_pipeline_detects(tmp_path, kitti_root, 
         np.testing.assert_allclose(written.score, want.score, atol=1e-4)
     assert main(["predict", "--data", str(kitti_root), "--split", "nope", "--out",
                  str(tmp_path / "x")]) == 2
+
+
+def test_auto_tries_every_available_runtime_in_order():
+    b = load_bundle()
+    assert runtime_candidates("auto", "auto", b, [CUDA, OV, CPU]) == [
+        ("cuda", "fp16"), ("openvino", "bf16"), ("cpu", "fp32")]
+    # bf16 asked for: only OpenVINO can, the others are left out rather than failing
+    assert runtime_candidates("auto", "bf16", b, [CUDA, OV, CPU]) == [("openvino", "bf16")]
+    with pytest.raises(RuntimeUnavailable, match="bf16 runs on the OpenVINO EP only"):
+        runtime_candidates("auto", "bf16", b, [CUDA, CPU])
+
+
+def test_auto_falls_back_when_a_listed_provider_cannot_run(monkeypatch):
+    """onnxruntime-gpu lists CUDA even on a machine without a GPU; auto must still serve."""
+    import onnxruntime as ort
+
+    monkeypatch.setattr(ort, "get_available_providers", lambda: [CUDA, CPU])
+    p = Pipeline(provider="auto")
+    assert (p.provider, p.precision) == ("cpu", "fp32")
+    with pytest.raises(RuntimeUnavailable):
+        Pipeline(provider="cuda")
