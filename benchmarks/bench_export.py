@@ -1,12 +1,18 @@
 """PyTorch eager vs onnxruntime (CPU EP, fp32), per graph and per preset, on real KITTI frames.
 
     .venv/bin/python benchmarks/bench_export.py [--presets fast paper] [--runs 5]
+    .venv/bin/python benchmarks/bench_export.py --grid [--presets fast] [--runs 15]
 
 For each preset a model is built (weights do not change the time), exported with
 `export.onnx_export.export_graphs`, and each graph is timed on the same voxels in the same loop:
 the VFE (voxels -> features) and 3DNet (features + coords -> head; for PyTorch the scatter into
 the BEV grid is `networks.scatter_to_bev`, for onnxruntime it runs inside 3dnet.onnx). Median ms
 per frame, single process, default thread counts (torch and onnxruntime both use every core).
+
+`--grid` instead measures what the bird's-eye-view scatter costs in 3dnet.onnx: onnxruntime's
+profiler splits each run into the sparse front (every node up to the first layer's output) and
+the rest of the CNN; beside it, in the same loop, the same CNN exported with a dense grid input
+is fed a grid built on the host (a fresh zeroed grid plus a NumPy scatter, timed apart).
 """
 from __future__ import annotations
 
@@ -14,6 +20,7 @@ import argparse
 import os
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -73,11 +80,83 @@ def bench_preset(preset: str, runs: int) -> dict[str, float]:
     return out
 
 
+def bench_grid(preset: str, runs: int) -> dict[str, float]:
+    import io
+    import json
+
+    cfg = get_config(preset)
+    torch.manual_seed(0)
+    model = Yolo3D(cfg).eval()
+    folder = Path(tempfile.mkdtemp())
+    vfe_path, net_path = export_graphs(model, folder)
+    w, h, d = cfg.grid_size
+    buffer = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        torch.onnx.export(model.net, (torch.zeros(1, cfg.bev_channels, h, w),), buffer,
+                          opset_version=17, input_names=["grid"], output_names=["head"],
+                          dynamo=False)
+    so = ort.SessionOptions()
+    so.enable_profiling = True
+    so.profile_file_prefix = str(folder / "profile")
+    sparse = ort.InferenceSession(str(net_path), so, providers=["CPUExecutionProvider"])
+    dense = ort.InferenceSession(buffer.getvalue(), providers=["CPUExecutionProvider"])
+    vfe = ort.InferenceSession(str(vfe_path), providers=["CPUExecutionProvider"])
+    points = kitti.read_velodyne(SAMPLES / "training" / "velodyne" / "000001.bin")
+    v = voxelize(points, cfg)
+    features = vfe.run(None, {"voxels": v.voxels, "num_points": v.num_points})[0]
+    c = cfg.fln_out
+
+    def host_grid():
+        grid = np.zeros((1, c * d, h, w), np.float32)
+        z, y, x = v.coords.T.astype(np.int64)
+        grid[0, np.arange(c)[None, :] * d + z[:, None], y[:, None], x[:, None]] = features
+        return grid
+
+    times = {"sparse": [], "dense": [], "grid": []}
+    for r in range(runs + 1):
+        t0 = time.perf_counter()
+        sparse.run(None, {"features": features, "coords": v.coords})
+        t1 = time.perf_counter()
+        grid = host_grid()
+        t2 = time.perf_counter()
+        dense.run(None, {"grid": grid})
+        t3 = time.perf_counter()
+        if r:
+            times["sparse"].append((t1 - t0) * 1e3)
+            times["grid"].append((t2 - t1) * 1e3)
+            times["dense"].append((t3 - t2) * 1e3)
+    events = json.loads(Path(sparse.end_profiling()).read_text())
+    per_run: dict[int, list[float]] = {"front": [], "rest": []}
+    runs_seen = [e for e in events if e.get("name") == "model_run"]
+    for run in runs_seen[1:]:
+        lo, hi = run["ts"], run["ts"] + run["dur"]
+        nodes = [e for e in events if e.get("cat") == "Node" and lo <= e["ts"] <= hi
+                 and e["name"].endswith("_kernel_time")]
+        front = sum(e["dur"] for e in nodes if e["name"].startswith("sparse_front/"))
+        per_run["front"].append(front / 1e3)
+        per_run["rest"].append((sum(e["dur"] for e in nodes) - front) / 1e3)
+    return {"voxels": len(v.coords), **{k: float(np.median(t)) for k, t in times.items()},
+            **{k: float(np.median(t)) for k, t in per_run.items()}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", nargs="+", default=["fast", "paper"])
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--grid", action="store_true", help="the cost of the BEV scatter instead")
     args = ap.parse_args()
+    if args.grid:
+        print(f"onnxruntime {ort.__version__} CPU EP, load average {os.getloadavg()[0]:.2f}, real "
+              f"KITTI frame 000001, median of {args.runs}")
+        print(f"{'preset':<7} {'voxels':>7} {'3dnet.onnx':>11} {'of it front':>12} {'rest':>7} "
+              f"{'dense CNN':>10} {'host grid':>10}")
+        for preset in args.presets:
+            r = bench_grid(preset, args.runs)
+            print(f"{preset:<7} {r['voxels']:>7} {r['sparse']:>11.1f} {r['front']:>12.1f} "
+                  f"{r['rest']:>7.1f} {r['dense']:>10.1f} {r['grid']:>10.1f}")
+        print(f"load average at the end {os.getloadavg()[0]:.2f}")
+        return
     print(f"torch {torch.__version__} ({torch.get_num_threads()} threads), onnxruntime "
           f"{ort.__version__}, load average {os.getloadavg()[0]:.2f}, real KITTI frame 000001, "
           f"median of {args.runs}")
