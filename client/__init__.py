@@ -4,8 +4,9 @@
     with Yolo3DClient("http://localhost:8000") as c:
         print(c.detect("000001.bin").detections)
 
-Of the project's other packages it imports only `server.schemas` (pydantic models, the one
-definition of the wire format); no torch, onnx, onnxruntime or FastAPI. The names below are
+It imports nothing of the project's other packages (its response models are its own,
+`client.models`, checked against the server's OpenAPI schema by a test); no torch, onnx,
+onnxruntime or FastAPI. The names below are
 resolved on first use (PEP 562): `import client.command`, which the `yolo3d` CLI does to list
 its subcommands, must not need httpx or pydantic, which a base install (numpy, tqdm,
 matplotlib) does not have.
@@ -18,9 +19,9 @@ _EXPORTS = {
     "Yolo3DClient": "client.sdk", "AsyncYolo3DClient": "client.sdk",
     "Yolo3DError": "client.sdk", "Yolo3DHTTPError": "client.sdk",
     "Yolo3DConnectionError": "client.sdk",
-    "DetectResponse": "server.schemas", "Detection": "server.schemas",
-    "CameraBox": "server.schemas", "PointCounts": "server.schemas", "Timings": "server.schemas",
-    "ModelRef": "server.schemas",
+    "DetectResponse": "client.models", "Detection": "client.models",
+    "CameraBox": "client.models", "PointCounts": "client.models", "Timings": "client.models",
+    "ModelRef": "client.models",
 }
 __all__ = list(_EXPORTS)
 

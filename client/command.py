@@ -24,7 +24,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from client.sdk import Yolo3DClient
-    from server.schemas import Detection, DetectResponse
+    from client.models import Detection, DetectResponse
 
 FORMATS = ("table", "json", "kitti")
 CLASS_COLOURS = {"Car": "#e6194b", "Pedestrian": "#4363d8", "Cyclist": "#f58231"}

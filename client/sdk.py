@@ -5,8 +5,9 @@
         for d in result.detections:
             print(d.cls, d.score, d.x, d.y, d.z, d.yaw)
 
-Both clients speak the wire format of `server.schemas` (the one definition both sides share)
-and nothing else of the project: no torch, no onnxruntime, no FastAPI. A request that fails for
+Both clients parse answers into their own models (`client.models`, checked against the
+server's OpenAPI schema by tests/client/test_models.py) and import nothing else of the project:
+no torch, no onnxruntime, no FastAPI. A request that fails for
 a passing reason (the server unreachable, a timeout, 502/503/504) is retried with exponential
 backoff, honouring the server's Retry-After; a 4xx is the caller's mistake and raised at once.
 """
@@ -28,7 +29,7 @@ import httpx
 import numpy as np
 from pydantic import ValidationError
 
-from server.schemas import API_VERSION, DetectResponse
+from client.models import API_VERSION, DetectResponse
 
 log = logging.getLogger("yolo3d.client")
 # A library's records are the application's to show: without a handler of the application's,

@@ -24,7 +24,7 @@ import onnx
 
 from export.onnx_export import OPSET, export_graphs
 from model.config import Config
-from server.bundle import BUNDLE_FORMAT, MANIFEST, sha256
+from model.manifest import BUNDLE_FORMAT, MANIFEST, sha256
 
 PRECISIONS = ("fp32", "fp16", "int8")
 # Frames of the calibration set for int8: enough to see every kind of scene the generator makes.

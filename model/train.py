@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.coding import decode_head, make_anchors
+from model.coding import decode_candidates, decode_head, make_anchors
 from model.config import Config
 from model.dataset import KittiDataset, collate, with_batch_index
 from model.evaluation import evaluate_labels
@@ -91,7 +91,9 @@ def predict_points(model: nn.Module, points: np.ndarray, anchors: np.ndarray, co
     head = model(torch.from_numpy(vox.voxels).to(device),
                  torch.from_numpy(vox.num_points.astype(np.int64)).to(device),
                  torch.from_numpy(coords).to(device), 1)
-    boxes, objectness, probs = decode_head(head[0].float().cpu().numpy(), anchors, config)
+    # the same decoding and selection as the server's pipeline
+    boxes, objectness, probs = decode_candidates(head[0].float().cpu().numpy(), anchors, config,
+                                                 score_threshold)
     return select_detections(boxes, objectness, probs, score_threshold, config.nms_iou)
 
 

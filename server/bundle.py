@@ -14,25 +14,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from model.config import Config
+from model.manifest import BUNDLE_FORMAT, GRAPHS, MANIFEST, sha256
 
-BUNDLE_FORMAT = "yolo3d-bundle-1"
-MANIFEST = "model.json"
-GRAPHS = ("vfe", "3dnet")
+__all__ = ["BUNDLE_FORMAT", "DEFAULT_BUNDLE", "MANIFEST", "Bundle", "BundleError", "load_bundle",
+           "sha256"]
 # The bundle that ships inside the package: what `yolo3d serve` runs without --model.
 DEFAULT_BUNDLE = Path(__file__).resolve().parent / "bundles" / "default"
 
 
 class BundleError(ValueError):
     """A bundle that cannot be served, with the reason."""
-
-
-def sha256(path: Path) -> str:
-    """Hex SHA-256 of a file, read in 1 MB blocks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass(frozen=True)

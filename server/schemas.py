@@ -1,8 +1,8 @@
 """The service's wire format: what `POST /v1/detect` answers, as pydantic models.
 
-The one definition of the JSON both sides speak: the server builds these, the client SDK parses
-the answer back into them. Pydantic only (no FastAPI, no onnxruntime), so the client can import
-this module with nothing but pydantic installed.
+The server builds these and publishes them in its OpenAPI schema; the client keeps its own
+models of the same answers (client/models.py), and tests/client/test_models.py checks the two
+against each other through that schema.
 """
 from __future__ import annotations
 

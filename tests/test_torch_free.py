@@ -67,3 +67,19 @@ def test_cli_help_without_torch():
     assert r.returncode == 0, r.stderr
     for command in ("synth", "show", "eval"):
         assert command in r.stdout
+
+
+def test_client_imports_nothing_of_the_other_packages():
+    """SPEC section 9: the client owns its response models and imports no project package."""
+    r = _run(
+        """
+        import importlib, pkgutil, sys
+        import client
+        for info in pkgutil.walk_packages(client.__path__, "client."):
+            importlib.import_module(info.name)
+        from client import DetectResponse, Yolo3DClient  # the lazy names resolve too
+        others = sorted(m for m in sys.modules if m.split(".")[0] in ("model", "server", "export"))
+        assert not others, others
+        """
+    )
+    assert r.returncode == 0, r.stderr

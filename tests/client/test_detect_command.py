@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from client.command import CLASS_COLOURS, add_parser, bev_corners, render_bev
-from server.schemas import Detection
+from client.models import Detection
 from tests.conftest import REPO
 from tests.serving import free_port
 

@@ -1,0 +1,20 @@
+"""What a model bundle is on disk, shared by the side that writes it (export) and the side that
+reads it (server): the manifest's name and format tag, the graphs a variant holds, the hash.
+Standard library only."""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+BUNDLE_FORMAT = "yolo3d-bundle-1"
+MANIFEST = "model.json"
+GRAPHS = ("vfe", "3dnet")
+
+
+def sha256(path: Path) -> str:
+    """Hex SHA-256 of a file, read in 1 MB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
