@@ -296,6 +296,8 @@ def train(config: Config, opts: RunOptions) -> dict:
         row = {"epoch": epoch + 1, "step": step, "lr": lr_at(step, total_steps, config),
                "seconds": round(time.time() - t0, 1),
                **{k: sums[k] / max(1, n_steps) for k in LOSS_TERMS}}
+        if device.type == "cuda":  # what the next run's batch size can be chosen from
+            row["gpu_max_mem_gb"] = round(torch.cuda.max_memory_allocated(device) / 1e9, 2)
         if world > 1:
             sums_all = [None] * world
             torch.distributed.all_gather_object(sums_all, _param_checksum(model))
