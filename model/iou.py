@@ -45,9 +45,10 @@ def _area_2d(a: np.ndarray) -> np.ndarray:
 
 
 def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
-    """num / den, 0 where num is 0 (no overlap) or den is not positive (degenerate boxes)."""
+    """num / den, 0 where num is 0 (no overlap) or den is not positive (degenerate boxes), and
+    at most 1 (an overlap of a box with itself can round a hair above its own area)."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = num / den
+        out = np.minimum(num / den, 1.0)
     return np.where((num > 0) & (den > 0), out, 0.0)
 
 
@@ -142,6 +143,9 @@ def _polygon_area(poly: np.ndarray, count: np.ndarray) -> np.ndarray:
     # Pad the unused slots with the first vertex: their shoelace terms then vanish and the
     # wrap-around term closes the polygon.
     filled = np.where(valid[..., None], poly, poly[:, :1, :])
+    # Relative to the first vertex: the area is the same, but the products stay the size of
+    # the polygon, not of its distance from the origin (far boxes would lose their digits).
+    filled = filled - filled[:, :1, :]
     x, y = filled[..., 0], filled[..., 1]
     cross = x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y
     return np.abs(cross.sum(axis=1)) / 2

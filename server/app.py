@@ -16,6 +16,7 @@ is a 4xx with a sentence in `detail`; nothing a client sends is meant to reach t
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import hmac
 import logging
 import time
@@ -60,7 +61,7 @@ class DetectQuery(BaseModel):
     point_dims: int = Field(default=4, ge=4, le=16,
                             description="float32 columns per point: 4 for KITTI (x, y, z, r), 5 "
                                         "with a ring column; columns past the 4th are ignored")
-    reflectance_scale: float = Field(default=1.0, gt=0.0,
+    reflectance_scale: float = Field(default=1.0, ge=1e-6, le=1e6,
                                      description="the sensor's full-scale reflectance (255 for "
                                                  "0..255); divided out to give the model 0..1")
     corners: bool = Field(default=False, description="add the 8 corners of each box")
@@ -184,7 +185,7 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
               openapi_extra={"requestBody": {"required": True, "content": {
                   "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
                   "multipart/form-data": {"schema": {
-                      "type": "object", "required": ["points"],
+                      "type": "object", "required": ["points"], "additionalProperties": False,
                       "properties": {"points": {"type": "string", "format": "binary"},
                                      "calib": {"type": "string", "format": "binary"}}}}}}})
     async def detect(request: Request, q: Annotated[DetectQuery, Query()]):
@@ -206,6 +207,7 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
                     calib = kitti.parse_calib(calib_text, "the calib part")
                 except ValueError as e:
                     raise ClientError(400, str(e)) from None
+                _check_calib(calib)
             parse_ms = (time.perf_counter() - t0) * 1e3
             result: PipelineResult = await service.gate.run(
                 lambda: p.detect(points, q.score_threshold, q.nms_iou, classes, q.max_detections))
@@ -362,6 +364,15 @@ def _parse_points(body: bytes, point_dims: int, reflectance_scale: float,
     return points
 
 
+def _check_calib(calib: kitti.Calib) -> None:
+    """NaN or Inf in a calib matrix would come out as null in the camera boxes (JSON has no NaN),
+    which the schema and the client SDK refuse: such a calib is malformed input, a 400."""
+    bad = [f.name for f in dataclasses.fields(calib)
+           if getattr(calib, f.name) is not None and not np.isfinite(getattr(calib, f.name)).all()]
+    if bad:
+        raise ClientError(400, f"the calib part: {', '.join(bad)} holds NaN or Inf")
+
+
 def _response(result: PipelineResult, p: Pipeline, calib, q: DetectQuery,
               timings: dict[str, float]) -> DetectResponse:
     det, vox, cfg = result.detections, result.voxels, p.config
@@ -371,6 +382,12 @@ def _response(result: PipelineResult, p: Pipeline, calib, q: DetectQuery,
     if calib is not None and len(det):
         labels = geometry.lidar_boxes_to_labels(det.boxes, names, det.scores, calib,
                                                 (q.image_width, q.image_height))
+        if not all(np.isfinite(a).all() for a in (labels.bbox, labels.location, labels.dimensions,
+                                                   labels.rotation_y, labels.alpha,
+                                                   labels.truncated)):
+            # Finite matrices can still overflow float64 (entries near 1e308).
+            raise ClientError(400, "the calib part maps the boxes to non-finite camera "
+                                   "coordinates: its matrices overflow float64")
         lines = kitti.format_labels(labels).splitlines()
         camera = [CameraBox(bbox=labels.bbox[i].tolist(), location=labels.location[i].tolist(),
                             dimensions=labels.dimensions[i].tolist(),
