@@ -165,6 +165,11 @@ class Pipeline:
             if got != json.loads(json.dumps(want)):
                 raise BundleError(f"{self.graph_files[graph]} was exported with another config "
                                   "than the manifest's")
+            # The other graph of the same export in this one's place (hash fixed up) has the
+            # right config; only its role says so (else it fails on the first run, or serves 500s).
+            if meta.get("yolo3d.graph") != graph:
+                raise BundleError(f"{self.graph_files[graph]} is the {meta.get('yolo3d.graph')!r} "
+                                  f"graph, not the {graph} graph the manifest lists it as")
 
     @property
     def runtime(self) -> str:

@@ -159,20 +159,25 @@ def _serve(args: argparse.Namespace) -> int:
 
     common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
                   timeout_graceful_shutdown=30, timeout_keep_alive=5)
+    pipeline = None
+    if settings.workers == 1:
+        from server.app import create_app, load_pipeline
+
+        # Loaded before the port is bound, so that a bundle failing at load time (a graph's
+        # embedded config or role, onnxruntime refusing a file) is one line and exit 2 too.
+        pipeline = load_pipeline(settings)
     print(f"yolo3d serve: {bundle.name} ({bundle.preset}, {bundle.hash}) on "
           f"http://{settings.host}:{settings.port}", file=sys.stderr, flush=True)
     # uvicorn drains in-flight requests on SIGTERM, then re-raises the signal; a drained
     # shutdown is a clean exit, so the re-raised signal ends the process with status 0.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    if settings.workers > 1:
+    if pipeline is not None:
+        uvicorn.run(create_app(settings, pipeline), **common)
+    else:
         # Each worker process builds its own app, from the environment.
         for key, value in given.items():
             os.environ[f"YOLO3D_{key.upper()}"] = str(value)
         uvicorn.run("server.app:create_app", factory=True, workers=settings.workers, **common)
-    else:
-        from server.app import create_app
-
-        uvicorn.run(create_app(settings), **common)
     return 0
 
 
