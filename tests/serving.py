@@ -40,10 +40,11 @@ def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> None:
 
 
 @contextlib.contextmanager
-def serve(env: dict | None = None, args: list[str] | None = None,
-          cwd: Path | None = None, python: str = sys.executable) -> Iterator[str]:
-    """Run `python -m yolo3d.cli serve --port P [args]` and yield its base URL; stopped with
-    SIGTERM (and killed if it lingers) on exit."""
+def serve_process(env: dict | None = None, args: list[str] | None = None,
+                  cwd: Path | None = None, python: str = sys.executable
+                  ) -> Iterator[tuple[str, subprocess.Popen, Path]]:
+    """Run `python -m yolo3d.cli serve --port P [args]` -> (its base URL, the process, its log
+    file); stopped with SIGTERM (and killed if it lingers) on exit, unless it already ended."""
     port = free_port()
     full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
     if cwd is None:
@@ -60,13 +61,22 @@ def serve(env: dict | None = None, args: list[str] | None = None,
         except RuntimeError as e:
             log.seek(0)
             raise RuntimeError(f"{e}; its output:\n{log.read()[-4000:]}") from None
-        yield url
+        yield url, proc, Path(log.name)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
         log.close()
         os.unlink(log.name)
+
+
+@contextlib.contextmanager
+def serve(env: dict | None = None, args: list[str] | None = None,
+          cwd: Path | None = None, python: str = sys.executable) -> Iterator[str]:
+    """As serve_process, yielding only the base URL."""
+    with serve_process(env, args, cwd, python) as (url, _, _):
+        yield url

@@ -25,7 +25,6 @@ Nothing is timed: waits are bounded (generous) only so that a hang fails instead
 from __future__ import annotations
 
 import ast
-import contextlib
 import json
 import os
 import re
@@ -35,11 +34,9 @@ import socket
 import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Iterator
 
 import httpx
 import numpy as np
@@ -49,7 +46,7 @@ from model import kitti
 from server.bundle import DEFAULT_BUNDLE, sha256
 from server.pipeline import Pipeline
 from tests.conftest import REPO, SAMPLE_IDS
-from tests.serving import free_port, wait_ready
+from tests.serving import free_port, serve_process
 
 KEY = "fault-key"
 AUTH = {"authorization": f"Bearer {KEY}"}
@@ -65,35 +62,9 @@ DOCS_ROUTES = {"/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"}
 
 # ---- servers -------------------------------------------------------------------------------
 
-@contextlib.contextmanager
-def _server(env: dict | None = None, args: list[str] | None = None
-            ) -> Iterator[tuple[str, subprocess.Popen, Path]]:
-    """`yolo3d serve` on a free port -> (url, the process, its log file); SIGTERM on exit."""
-    port = free_port()
-    full_env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1",
-                "YOLO3D_PROVIDER": "cpu", **(env or {})}
-    log = tempfile.NamedTemporaryFile("w+", prefix="yolo3d-faults-", suffix=".log", delete=False)
-    proc = subprocess.Popen([sys.executable, "-m", "yolo3d.cli", "serve", "--port", str(port),
-                             *(args or [])], cwd=REPO, env=full_env, stdout=log,
-                            stderr=subprocess.STDOUT, text=True)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        try:
-            wait_ready(url, proc)
-        except RuntimeError as e:
-            log.seek(0)
-            raise RuntimeError(f"{e}; its output:\n{log.read()[-4000:]}") from None
-        yield url, proc, Path(log.name)
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        log.close()
-        os.unlink(log.name)
+def _server(env: dict | None = None, args: list[str] | None = None):
+    """`yolo3d serve` (CPU EP) on a free port -> (url, the process, its log file)."""
+    return serve_process({"YOLO3D_PROVIDER": "cpu", **(env or {})}, args)
 
 
 @pytest.fixture(scope="module")
