@@ -170,6 +170,12 @@ class Pipeline:
             if meta.get("yolo3d.graph") != graph:
                 raise BundleError(f"{self.graph_files[graph]} is the {meta.get('yolo3d.graph')!r} "
                                   f"graph, not the {graph} graph the manifest lists it as")
+            # bf16 runs the fp32 graphs; the int8 variant keeps the fp32 VFE.
+            want_precision = {"bf16": "fp32", "int8": "fp32" if graph == "vfe" else "int8"}.get(
+                self.precision, self.precision)
+            if meta.get("yolo3d.precision") != want_precision:
+                raise BundleError(f"{self.graph_files[graph]} is a {meta.get('yolo3d.precision')} "
+                                  f"graph, listed as {want_precision}")
 
     @property
     def runtime(self) -> str:

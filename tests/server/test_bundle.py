@@ -112,3 +112,15 @@ def test_an_unloadable_graph_is_a_bundle_error(copy):
     _write(copy, manifest)
     with pytest.raises(BundleError, match="could not be loaded by onnxruntime"):
         Pipeline(copy, provider="cpu", precision="fp32")
+
+
+def test_a_graph_of_another_precision_is_refused(copy):
+    """The fp16 3DNet copied over the fp32 one, hash fixed up: same config, same role, but its
+    precision tag gives it away."""
+    shutil.copy(copy / "3dnet.fp16.onnx", copy / "3dnet.onnx")
+    manifest = _manifest(copy)
+    manifest["graphs"]["fp32"]["3dnet"]["sha256"] = sha256(copy / "3dnet.onnx")
+    _write(copy, manifest)
+    with pytest.raises(BundleError, match="is a fp16 graph, listed as fp32"):
+        Pipeline(load_bundle(copy), provider="cpu", precision="fp32")
+    Pipeline(load_bundle(copy), provider="cpu", precision="fp16")  # its own slot still serves
