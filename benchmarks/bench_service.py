@@ -25,6 +25,7 @@ import argparse
 import os
 import socket
 import subprocess
+import tempfile
 import sys
 import threading
 import time
@@ -67,13 +68,17 @@ def start_server(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
     if args.model:
         cmd += ["--model", args.model]
     env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    # The log goes to a file: a pipe nobody reads fills up after a few hundred access-log
+    # lines and then blocks the server mid-benchmark.
+    log = tempfile.TemporaryFile("w+")
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=log,
+                            text=True)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            sys.exit(f"yolo3d serve exited with {proc.returncode}:\n{proc.stderr.read()}")
+            log.seek(0)
+            sys.exit(f"yolo3d serve exited with {proc.returncode}:\n{log.read()[-4000:]}")
         try:
             with urllib.request.urlopen(f"{url}/readyz", timeout=2) as r:
                 if r.status == 200:

@@ -87,36 +87,41 @@ def decode(t: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     return boxes
 
 
-def decode_head(head: np.ndarray, anchors: np.ndarray, config: Config):
-    """One frame's head (A*(8+K), H, W) as NumPy -> (boxes (H, W, A, 7), objectness (H, W, A),
-    class probabilities (H, W, A, K)). The same decoding serves validation and the server."""
+def _per_anchor(head: np.ndarray, config: Config) -> np.ndarray:
+    """One frame's head (A*(8+K), H, W) -> (H, W, A, 8+K) float64, anchors in make_anchors' order."""
     a = config.num_anchors_per_cell
     k = len(config.classes)
     _, h, w = head.shape
-    x = np.asarray(head, dtype=np.float64).reshape(a, 8 + k, h, w).transpose(2, 3, 0, 1)
-    boxes = decode(x[..., :BOX_CODE], anchors)
+    return np.asarray(head, dtype=np.float64).reshape(a, 8 + k, h, w).transpose(2, 3, 0, 1)
+
+
+def _confidences(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-anchor rows (..., 8+K) -> (objectness (...), class probabilities (..., K))."""
     objectness = 1.0 / (1.0 + np.exp(-x[..., BOX_CODE]))
     logits = x[..., BOX_CODE + 1:]
     e = np.exp(logits - logits.max(axis=-1, keepdims=True))
-    return boxes, objectness, e / e.sum(axis=-1, keepdims=True)
+    return objectness, e / e.sum(axis=-1, keepdims=True)
+
+
+def decode_head(head: np.ndarray, anchors: np.ndarray, config: Config):
+    """One frame's head (A*(8+K), H, W) as NumPy -> (boxes (H, W, A, 7), objectness (H, W, A),
+    class probabilities (H, W, A, K)): every predictor, as training's ignore mask needs them."""
+    x = _per_anchor(head, config)
+    objectness, probs = _confidences(x)
+    return decode(x[..., :BOX_CODE], anchors), objectness, probs
 
 
 def decode_candidates(head: np.ndarray, anchors: np.ndarray, config: Config,
                       score_threshold: float):
     """As decode_head, but only for the predictors that can pass `score_threshold`
     (objectness x best class probability): -> (boxes (M, 7), objectness (M,), probs (M, K)).
+    The server and training-time validation decode with this.
 
     Serving needs the boxes of a few dozen predictors out of thousands; scoring first and
     decoding the survivors skips the exp/log work of the rest. The same values as decode_head
     for those predictors."""
-    a = config.num_anchors_per_cell
-    k = len(config.classes)
-    _, h, w = head.shape
-    x = np.asarray(head).reshape(a, 8 + k, h, w).transpose(2, 3, 0, 1).reshape(-1, 8 + k)
-    objectness = 1.0 / (1.0 + np.exp(-x[:, BOX_CODE].astype(np.float64)))
-    logits = x[:, BOX_CODE + 1:].astype(np.float64)
-    e = np.exp(logits - logits.max(axis=-1, keepdims=True))
-    probs = e / e.sum(axis=-1, keepdims=True)
+    x = _per_anchor(head, config).reshape(-1, 8 + len(config.classes))
+    objectness, probs = _confidences(x)
     keep = np.flatnonzero(objectness * probs.max(axis=1) >= score_threshold)
     boxes = decode(x[keep, :BOX_CODE], anchors.reshape(-1, 7)[keep])
     return boxes, objectness[keep], probs[keep]

@@ -191,12 +191,11 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
     async def detect(request: Request, q: Annotated[DetectQuery, Query()]):
         """Detect objects in one point cloud (float32 rows of `point_dims` columns)."""
         p = ready_pipeline()
-        classes = _parse_classes(q.classes, p.config.classes)
+        classes = _parse_classes(q.classes, p)
         if not service.gate.enter():
             raise ClientError(503, f"server busy: {service.gate.capacity} requests are already "
                                    "running or queued; retry shortly",
                               {"Retry-After": str(settings.retry_after_s)}, reason="overloaded")
-        service.metrics.in_flight += 1
         try:
             t0 = time.perf_counter()
             body, calib_text = await _read_upload(request, settings)
@@ -212,7 +211,6 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
             result: PipelineResult = await service.gate.run(
                 lambda: p.detect(points, q.score_threshold, q.nms_iou, classes, q.max_detections))
         finally:
-            service.metrics.in_flight -= 1
             service.gate.leave()
         timings = {"parse": parse_ms, **result.timings_ms}
         timings["total"] = (time.perf_counter() - t0) * 1e3
@@ -249,7 +247,7 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
 
     @app.get("/metrics", response_class=PlainTextResponse)
     async def metrics() -> str:
-        return service.metrics.render()
+        return service.metrics.render(in_flight=service.gate.inside if service.gate else 0)
 
     return app
 
@@ -279,14 +277,18 @@ class _MetricsMiddleware:
             self.metrics.request(endpoint, status["code"], time.perf_counter() - t0)
 
 
-def _parse_classes(text: str | None, known: tuple[str, ...]) -> tuple[str, ...] | None:
+def _parse_classes(text: str | None, pipeline: Pipeline) -> tuple[str, ...] | None:
+    """'Car,Cyclist' -> ('Car', 'Cyclist'), checked against the model before any upload is read."""
     if text is None:
         return None
     names = tuple(c.strip() for c in text.split(",") if c.strip())
-    unknown = [c for c in names if c not in known]
-    if unknown or not names:
-        raise ClientError(422, f"classes: unknown {unknown or [text]}; this model detects "
-                               f"{', '.join(known)}")
+    if not names:
+        raise ClientError(422, f"classes: no class name in {text!r}; this model detects "
+                               f"{', '.join(pipeline.config.classes)}")
+    try:
+        pipeline.class_indices(names)
+    except ValueError as e:
+        raise ClientError(422, f"classes: {e}") from None
     return names
 
 

@@ -37,7 +37,6 @@ class Metrics:
         self.rejected: dict[str, int] = defaultdict(int)
         self.stages: dict[str, Histogram] = defaultdict(Histogram)
         self.latency: dict[str, Histogram] = defaultdict(Histogram)
-        self.in_flight = 0
 
     def request(self, endpoint: str, status: int, seconds: float) -> None:
         self.requests[(endpoint, status)] += 1
@@ -47,7 +46,8 @@ class Metrics:
         for stage, ms in timings_ms.items():
             self.stages[stage].observe(ms / 1e3)
 
-    def render(self) -> str:
+    def render(self, in_flight: int) -> str:
+        """The exposition text; `in_flight` is the admission gate's count, read at the time."""
         out = ["# HELP yolo3d_requests_total Requests by endpoint and HTTP status.",
                "# TYPE yolo3d_requests_total counter"]
         for (endpoint, status), n in sorted(self.requests.items()):
@@ -57,7 +57,7 @@ class Metrics:
         for reason, n in sorted(self.rejected.items()):
             out.append(f'yolo3d_rejected_total{{reason="{reason}"}} {n}')
         out += ["# HELP yolo3d_in_flight Inferences running or waiting for their turn.",
-                "# TYPE yolo3d_in_flight gauge", f"yolo3d_in_flight {self.in_flight}"]
+                "# TYPE yolo3d_in_flight gauge", f"yolo3d_in_flight {in_flight}"]
         out += _histograms("yolo3d_stage_seconds", "stage", self.stages,
                            "Time per stage of /v1/detect.")
         out += _histograms("yolo3d_request_seconds", "endpoint", self.latency,

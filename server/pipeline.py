@@ -197,12 +197,7 @@ class Pipeline:
             raise ValueError(f"nms_iou must be in (0, 1], got {nms_iou}")
         if max_detections is not None and max_detections < 1:
             raise ValueError(f"max_detections must be >= 1, got {max_detections}")
-        class_idx = None
-        if classes is not None:
-            unknown = [c for c in classes if c not in cfg.classes]
-            if unknown:
-                raise ValueError(f"unknown classes {unknown}; this model detects {list(cfg.classes)}")
-            class_idx = np.array([cfg.classes.index(c) for c in classes], dtype=np.int64)
+        class_idx = self.class_indices(classes)
 
         t0 = time.perf_counter()
         vox = voxelize(points, cfg)
@@ -211,9 +206,9 @@ class Pipeline:
             empty = Detections(np.zeros((0, 7)), np.zeros(0), np.zeros(0, dtype=np.int64))
             ms = {"voxelize": (t1 - t0) * 1e3, "vfe": 0.0, "3dnet": 0.0, "decode_nms": 0.0}
             return PipelineResult(empty, vox, {**ms, "total": sum(ms.values())})
-        features = self._vfe.run(None, {"voxels": vox.voxels, "num_points": vox.num_points})[0]
+        features = self._features(vox)
         t2 = time.perf_counter()
-        head = self._net.run(None, {"features": features, "coords": vox.coords})[0]
+        head = self._head(vox, features)
         t3 = time.perf_counter()
         boxes, objectness, probs = decode_candidates(head[0], self.anchors, cfg, score_threshold)
         det = select_detections(boxes, objectness, probs, score_threshold, nms_iou,
@@ -223,11 +218,28 @@ class Pipeline:
         return PipelineResult(det, vox, {**{k: float(v) for k, v in ms.items()},
                                          "total": (t4 - t0) * 1e3})
 
+    def class_indices(self, classes: tuple[str, ...] | None) -> np.ndarray | None:
+        """Class names -> their indices (K',) int64, None for all; ValueError for an unknown one."""
+        if classes is None:
+            return None
+        known = self.config.classes
+        unknown = [c for c in classes if c not in known]
+        if unknown:
+            raise ValueError(f"unknown classes {unknown}; this model detects {', '.join(known)}")
+        return np.array([known.index(c) for c in classes], dtype=np.int64)
+
+    def _features(self, vox: Voxels) -> np.ndarray:
+        """vfe.onnx: voxels -> features (N, C)."""
+        return self._vfe.run(None, {"voxels": vox.voxels, "num_points": vox.num_points})[0]
+
+    def _head(self, vox: Voxels, features: np.ndarray) -> np.ndarray:
+        """3dnet.onnx: features (N, C) + coords -> head (1, A*(8+K), H', W')."""
+        return self._net.run(None, {"features": features, "coords": vox.coords})[0]
+
     def head(self, points: np.ndarray) -> np.ndarray:
         """The raw head output (1, A*(8+K), H', W') of one cloud, for parity checks."""
         vox = voxelize(points, self.config)
-        features = self._vfe.run(None, {"voxels": vox.voxels, "num_points": vox.num_points})[0]
-        return self._net.run(None, {"features": features, "coords": vox.coords})[0]
+        return self._head(vox, self._features(vox))
 
     def warmup(self, rounds: int = 2) -> None:
         """Run a synthetic cloud through so the first request does not pay for lazy set-up."""
