@@ -216,6 +216,9 @@ def train(config: Config, opts: RunOptions) -> dict:
         if "epochs" in opts.extra:  # ...unless told to run longer
             config = config.replace(train=dataclasses.replace(config.train, epochs=opts.extra["epochs"]))
         start_epoch, step, best, history = state["epoch"], state["step"], state["best"], state["history"]
+        if is_main:  # an interrupted epoch logged steps the checkpoint never saw: they are redone
+            _drop_rows_after(out / "steps.csv", "step", step)
+            _drop_rows_after(out / "metrics.csv", "epoch", start_epoch)
 
     torch.manual_seed(config.seed)
     train_ids = split_frame_ids(opts.data, "train")[: opts.max_train_frames]
@@ -335,6 +338,21 @@ def format_epoch(row: dict) -> str:
         parts.append("Car AP_BEV R40 e/m/h " + "/".join(f"{row[f'bev_R40_{d}']:.2f}" for d in ("easy", "moderate", "hard")))
         parts.append("AP_3D R40 e/m/h " + "/".join(f"{row[f'3d_R40_{d}']:.2f}" for d in ("easy", "moderate", "hard")))
     return ", ".join(parts)
+
+
+def _drop_rows_after(path: Path, column: str, last: int) -> None:
+    """Keep only the rows of a CSV log whose `column` is at most `last`."""
+    if not path.exists():
+        return
+    with open(path) as f:
+        reader = csv.DictReader(f)
+        keys, rows = reader.fieldnames or [], list(reader)
+    kept = [r for r in rows if int(float(r[column])) <= last]
+    if len(kept) < len(rows):
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(kept)
 
 
 def _append_csv(path: Path, row: dict) -> None:

@@ -61,6 +61,11 @@ def test_resume_continues_exactly(tiny_data, tmp_path):
     train(cfg, RunOptions(data=tiny_data, out=tmp_path / "b", progress=False, steps_per_epoch=2,
                           max_val_frames=1, stop_after=1))
     assert load_checkpoint(tmp_path / "b" / "last.pt")["epoch"] == 1
+    # A run killed inside epoch 2 has logged steps its checkpoint never saw.
+    with open(tmp_path / "b" / "steps.csv") as f:
+        lines = f.readlines()
+    with open(tmp_path / "b" / "steps.csv", "a") as f:
+        f.write(lines[-1].replace("1,2,", "2,3,", 1))
     resumed = train(cfg, RunOptions(data=tiny_data, out=tmp_path / "b", progress=False,
                                     steps_per_epoch=2, max_val_frames=1, resume=True))
     a = load_checkpoint(tmp_path / "a" / "last.pt")
@@ -69,6 +74,9 @@ def test_resume_continues_exactly(tiny_data, tmp_path):
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
     assert straight["total"] == resumed["total"]
+    logged = [[r["epoch"], r["step"], r["total"]] for r in csv.DictReader(open(tmp_path / "b" / "steps.csv"))]
+    assert logged == [[r["epoch"], r["step"], r["total"]]
+                      for r in csv.DictReader(open(tmp_path / "a" / "steps.csv"))]
 
 
 def test_checkpoint_loads_weights_only_and_refuses_others(tiny_data, tmp_path):
