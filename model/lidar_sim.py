@@ -98,7 +98,13 @@ class Sensor:
 
 @dataclass(frozen=True)
 class Ground:
-    """z(x, y) = -h0 + slope . (x, y) + curvature * (x^2 + y^2) + sum_k amp_k sin(k_k . (x, y) + ph_k).
+    """z(x, y) = -h0 + slope . (x, y) + curvature * (x^2 + y^2) + hill(s)
+                 + sum_k amp_k sin(k_k . (x, y) + ph_k).
+
+    hill is a road engineer's vertical curve along the unit vector `hill_along` (s = along .
+    (x, y)): flat before `hill_start`, the grade changing linearly by `hill_grade` over
+    `hill_length` metres (a parabola), then a constant grade. Real KITTI roads rise and dip by
+    tens of centimetres within the range; a plane with a small curvature cannot do that.
 
     Albedo: bands across the unit vector `across` (offset from `origin`, metres): each band
     (lo, hi, albedo, dash_period, dash_duty) paints [lo, hi); dash_period 0 means solid;
@@ -107,6 +113,10 @@ class Ground:
     h0: float = 1.73
     slope: tuple[float, float] = (0.0, 0.0)
     curvature: float = 0.0
+    hill_along: tuple[float, float] = (1.0, 0.0)
+    hill_start: float = 0.0
+    hill_length: float = 1.0
+    hill_grade: float = 0.0  # change of dz/ds over the curve; 0: no hill
     waves: tuple[tuple[float, float, float, float], ...] = ()  # (amp, kx, ky, phase)
     albedo: float = 0.3
     origin: tuple[float, float] = (0.0, 0.0)
@@ -116,14 +126,28 @@ class Ground:
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """x, y (...) -> ground z (...)."""
         z = -self.h0 + self.slope[0] * x + self.slope[1] * y + self.curvature * (x * x + y * y)
+        if self.hill_grade:
+            z = z + self._hill(x, y)[0]
         for amp, kx, ky, ph in self.waves:
             z = z + amp * np.sin(kx * x + ky * y + ph)
         return z
+
+    def _hill(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x, y (...) -> (hill height, its derivative along hill_along) each (...)."""
+        s = self.hill_along[0] * x + self.hill_along[1] * y
+        into = np.clip(s - self.hill_start, 0.0, self.hill_length)
+        height = self.hill_grade * (into * into / (2 * self.hill_length)
+                                    + np.maximum(s - self.hill_start - self.hill_length, 0.0))
+        return height, self.hill_grade * into / self.hill_length
 
     def gradient(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x, y (...) -> (dz/dx, dz/dy) each (...)."""
         gx = self.slope[0] + 2 * self.curvature * x
         gy = self.slope[1] + 2 * self.curvature * y
+        if self.hill_grade:
+            ds = self._hill(x, y)[1]
+            gx = gx + ds * self.hill_along[0]
+            gy = gy + ds * self.hill_along[1]
         for amp, kx, ky, ph in self.waves:
             c = amp * np.cos(kx * x + ky * y + ph)
             gx = gx + c * kx
@@ -365,23 +389,46 @@ def _hit_ellipsoids(d, centre, semi, rot):
     return keep, t, cos
 
 
+def _first_root(qa, qb, qc, lo, hi):
+    """The smallest root t of qa t^2 + qb t + qc = 0 with max(lo, 0) < t <= hi, else inf; all (R,)."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        disc = qb * qb - 4 * qa * qc
+        sq = np.sqrt(np.maximum(disc, 0))
+        q = -0.5 * (qb + np.where(qb >= 0, sq, -sq))  # the cancellation-free pair of roots
+        linear = np.abs(qa) < 1e-12
+        r1 = np.where(linear, -qc / qb, q / qa)
+        r2 = np.where(linear, np.inf, qc / q)
+    best = np.full(qa.shape, np.inf)
+    for r in (r1, r2):
+        ok = (disc >= 0) & np.isfinite(r) & (r > np.maximum(lo, 0)) & (r <= hi)
+        best = np.where(ok & (r < best), r, best)
+    return best
+
+
 def _hit_ground(d, ground: Ground, max_range: float):
     """d (R, 3) -> (keep, t, cos) (R,) against the height field."""
     dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
     rho2 = dx * dx + dy * dy
-    # Quadratic part analytically: curvature rho^2 t^2 + (slope . d - dz) t - h0 = 0.
+    # Without the waves, the height along a ray is quadratic in t on each piece of the hill
+    # (before, on and after its curve), so every piece is solved exactly; qa t^2 + qb t + qc = 0.
     qa = ground.curvature * rho2
     qb = ground.slope[0] * dx + ground.slope[1] * dy - dz
-    qc = -ground.h0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lin = np.where(qb > 1e-9, -qc / qb, np.inf)
-        disc = qb * qb - 4 * qa * qc
-        sq = np.sqrt(np.maximum(disc, 0))
-        # The root nearer zero, written to stay stable when qa -> 0.
-        quad = np.where(disc >= 0, (2 * -qc) / (qb + np.where(qb >= 0, sq, -sq)), np.inf)
-    t = np.where(np.abs(qa) < 1e-12, lin, quad)
-    t = np.where(t > 0, t, np.inf)
-    # The small undulations: Newton steps on f(t) = t dz - z_g(t d), clipped, from the quadric.
+    qc = np.full_like(dx, -ground.h0)
+    if not ground.hill_grade:
+        t = _first_root(qa, qb, qc, 0.0, np.inf)
+    else:
+        u = ground.hill_along[0] * dx + ground.hill_along[1] * dy  # ds/dt
+        s0, length, grade = ground.hill_start, ground.hill_length, ground.hill_grade
+        with np.errstate(divide="ignore"):
+            inv_u = np.where(u > 1e-9, 1.0 / u, np.inf)  # a ray going backwards never climbs it
+        t0 = np.where(u > 1e-9, s0 * inv_u, np.inf)
+        t1 = np.where(u > 1e-9, (s0 + length) * inv_u, np.inf)
+        k = grade / (2 * length)
+        before = _first_root(qa, qb, qc, 0.0, t0)
+        curve = _first_root(qa + k * u * u, qb - 2 * k * u * s0, qc + k * s0 * s0, t0, t1)
+        after = _first_root(qa, qb + grade * u, qc - grade * (s0 + length / 2), t1, np.inf)
+        t = np.where(np.isfinite(before), before, np.where(np.isfinite(curve), curve, after))
+    # The small undulations: Newton steps on f(t) = t dz - z_g(t d), clipped, from the solve above.
     ok = np.isfinite(t) & (t < 1.5 * max_range)
     if ground.waves and ok.any():
         tt = t[ok]
@@ -395,7 +442,8 @@ def _hit_ground(d, ground: Ground, max_range: float):
             tt = tt + np.clip(step, -0.1 * tt, 0.1 * tt)
         t[ok] = tt
     keep = np.isfinite(t) & (t <= max_range) & (t > 0)
-    x, y = np.where(keep, t * dx, 0), np.where(keep, t * dy, 0)
+    t_kept = np.where(keep, t, 0.0)
+    x, y = t_kept * dx, t_kept * dy
     gx, gy = ground.gradient(x, y)
     nrm = np.sqrt(gx * gx + gy * gy + 1)
     cos = np.abs(-gx * dx - gy * dy + dz) / nrm

@@ -50,6 +50,11 @@ DONTCARE_MIN_HEIGHT_PX = 4.0
 # Occlusion level from the visible share v of an object's rays: v >= 0.8 -> 0, >= 0.4 -> 1, else 2.
 OCCLUSION_VISIBLE = (0.8, 0.4)
 WORLD_S = (-60.0, 100.0)  # extent of the street along the road, m from the sensor
+HILL_PROBABILITY = 0.7  # share of frames whose road rises or dips ahead
+HILL_START = (0.0, 50.0)  # m ahead of the sensor where the vertical curve begins
+HILL_LENGTH = (15.0, 60.0)  # m over which the grade changes
+HILL_GRADE_SIGMA, HILL_GRADE_MAX = 0.03, 0.08  # change of grade (dz/ds), normal, clipped
+HILL_RISE_MAX, HILL_RISE_AT = 1.2, 70.0  # m: the most a hill lifts or drops the road, by 70 m
 PART_INSET = 0.04  # m between an object's surfaces and its label box
 SENSOR = Sensor()
 MARKER = ".yolo3d_synth"  # written into a data set's root; lets a rerun overwrite it
@@ -329,7 +334,20 @@ def _sample_ground(road: _Road, rng: np.random.Generator) -> Ground:
     for edge in (lanes[0] - 1.6, lanes[-1] + 1.6):
         if abs(edge) < road.half:
             bands.append((edge - 0.06, edge + 0.06, mark, 0.0, 1.0))
+    # Vertical curves: KITTI's labelled objects at 30-70 m stand 0.3-0.8 m above or below the
+    # sensor's ground plane (the real sample frames); a hill or dip ahead of the sensor.
+    hilly = rng.random() < HILL_PROBABILITY
+    hill = dict(hill_along=(float(np.cos(road.psi)), float(np.sin(road.psi))),
+                hill_start=float(rng.uniform(*HILL_START)), hill_length=float(rng.uniform(*HILL_LENGTH)),
+                hill_grade=float(np.clip(rng.normal(0, HILL_GRADE_SIGMA), -HILL_GRADE_MAX, HILL_GRADE_MAX)))
+    # Kept within what the z range can hold: at most HILL_RISE_MAX up or down at the range's end.
+    rise = Ground(**hill).height(np.float64(HILL_RISE_AT), np.float64(0.0)) + Ground().h0
+    if abs(rise) > HILL_RISE_MAX:
+        hill["hill_grade"] *= HILL_RISE_MAX / abs(rise)
+    if not hilly:
+        hill["hill_grade"] = 0.0
     return Ground(
+        **hill,
         h0=float(SENSOR.height + rng.normal(0, 0.03)),
         slope=tuple(float(v) for v in rng.normal(0, 0.01, 2)),
         curvature=float(rng.normal(0, 2e-5)),
