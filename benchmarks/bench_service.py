@@ -22,15 +22,11 @@ The load average is printed at the start and the end: the numbers mean little on
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
-import socket
-import subprocess
-import tempfile
 import sys
 import threading
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import httpx
@@ -39,55 +35,15 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.common import load_average  # noqa: E402
 from model import kitti  # noqa: E402
 from server.pipeline import STAGES, Pipeline  # noqa: E402
+from tests.serving import serve_process  # noqa: E402
 
 SAMPLES = REPO.parent / "shared" / "kitti_samples"
 SERVER_STAGES = ("parse", *STAGES)  # parse, voxelize, vfe, 3dnet, decode_nms
 CLIENTS = (1, 2, 4)
 WARMUP = 3
-
-
-def load_average() -> str:
-    try:
-        return " ".join(f"{v:.2f}" for v in os.getloadavg())
-    except OSError:
-        return "n/a"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_server(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
-    port = free_port()
-    cmd = [sys.executable, "-m", "yolo3d.cli", "serve", "--port", str(port),
-           "--provider", args.provider, "--precision", args.precision]
-    if args.model:
-        cmd += ["--model", args.model]
-    env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
-    # The log goes to a file: a pipe nobody reads fills up after a few hundred access-log
-    # lines and then blocks the server mid-benchmark.
-    log = tempfile.TemporaryFile("w+")
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=log,
-                            text=True)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            log.seek(0)
-            sys.exit(f"yolo3d serve exited with {proc.returncode}:\n{log.read()[-4000:]}")
-        try:
-            with urllib.request.urlopen(f"{url}/readyz", timeout=2) as r:
-                if r.status == 200:
-                    return proc, url
-        except (urllib.error.URLError, ConnectionError, TimeoutError):
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    sys.exit(f"{url} was not ready after 120 s")
 
 
 def run_clients(url: str, body: bytes, headers: dict, clients: int, requests: int) -> dict:
@@ -162,12 +118,15 @@ def main() -> None:
     if args.api_key:
         headers["authorization"] = f"Bearer {args.api_key}"
 
-    proc = None
-    if args.url:
-        url = args.url.rstrip("/")
-    else:
-        proc, url = start_server(args)
-    try:
+    with contextlib.ExitStack() as stack:
+        started = not args.url
+        if args.url:
+            url = args.url.rstrip("/")
+        else:
+            serve_args = ["--provider", args.provider, "--precision", args.precision]
+            url, _, _ = stack.enter_context(serve_process(
+                args=serve_args + (["--model", args.model] if args.model else []),
+                ready_timeout=120))
         info = httpx.get(f"{url}/v1/model", headers=headers, timeout=30)
         info.raise_for_status()
         info = info.json()
@@ -178,20 +137,13 @@ def main() -> None:
                   f"{pipeline.bundle.hash} (pass --model)")
         print(f"model {info['name']} ({info['preset']} preset, {info['hash']}) on {info['runtime']}; "
               f"frame {args.frame}: {len(points)} points, {len(body)} bytes; server {url}"
-              f"{' (started here)' if proc else ''}; limits {info['limits']}")
+              f"{' (started here)' if started else ''}; limits {info['limits']}")
 
         pipeline.warmup(WARMUP)
         half = args.requests // 2
         bare = bare_graphs(pipeline, points, half)
         levels = [run_clients(url, body, headers, c, args.requests) for c in CLIENTS]
         bare += bare_graphs(pipeline, points, args.requests - half)
-    finally:
-        if proc is not None:
-            proc.terminate()
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
 
     cols = ("clients", "req/s", "p50 ms", "p99 ms", *SERVER_STAGES, "queue", "http", "503s")
     print()

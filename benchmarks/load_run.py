@@ -33,15 +33,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import re
-import socket
-import subprocess
 import sys
-import tempfile
 import time
-import urllib.error
-import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,27 +47,16 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.common import load_average  # noqa: E402
 from model import kitti  # noqa: E402
 from server.pipeline import Pipeline  # noqa: E402
+from tests.serving import serve_process  # noqa: E402
 
 SAMPLES = REPO.parent / "shared" / "kitti_samples"
 FRAMES = ("000000", "000001", "000002")
 OCTET = "application/octet-stream"
 SCORE_ATOL, BOX_ATOL = 1e-5, 1e-4
 BOX_KEYS = ("x", "y", "z", "l", "w", "h", "yaw")
-
-
-def load_average() -> str:
-    try:
-        return " ".join(f"{v:.2f}" for v in os.getloadavg())
-    except OSError:
-        return "n/a"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def rss_mb(pid: int) -> float | None:
@@ -82,38 +67,6 @@ def rss_mb(pid: int) -> float | None:
         return None
     m = re.search(r"^VmRSS:\s+(\d+) kB", text, re.M)
     return int(m.group(1)) / 1024 if m else None
-
-
-def start_server(args: argparse.Namespace) -> tuple[subprocess.Popen, str, object]:
-    port = free_port()
-    cmd = [sys.executable, "-m", "yolo3d.cli", "serve", "--port", str(port),
-           "--provider", args.provider]
-    if args.model:
-        cmd += ["--model", args.model]
-    env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1",
-           "YOLO3D_MAX_CONCURRENT": str(args.max_concurrent),
-           "YOLO3D_MAX_QUEUE": str(args.max_queue),
-           "YOLO3D_RETRY_AFTER_S": str(args.retry_after), "YOLO3D_LOG_LEVEL": "warning"}
-    if args.api_key:
-        env["YOLO3D_API_KEY"] = args.api_key
-    # The log goes to a file: a pipe nobody reads fills up and blocks the server.
-    log = tempfile.NamedTemporaryFile("w+", prefix="yolo3d-load-", suffix=".log", delete=False)
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            log.seek(0)
-            sys.exit(f"yolo3d serve exited with {proc.returncode}:\n{log.read()[-4000:]}")
-        try:
-            with urllib.request.urlopen(f"{url}/readyz", timeout=2) as r:
-                if r.status == 200:
-                    return proc, url, log
-        except (urllib.error.URLError, ConnectionError, TimeoutError):
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    sys.exit(f"{url} was not ready after 180 s")
 
 
 @dataclass
@@ -313,13 +266,20 @@ def main() -> int:
     headers = {"content-type": OCTET}
     if args.api_key:
         headers["authorization"] = f"Bearer {args.api_key}"
-    proc = log = None
-    if args.url:
-        url, pid = args.url.rstrip("/"), args.pid
-    else:
-        proc, url, log = start_server(args)
-        pid = proc.pid
-    try:
+    with contextlib.ExitStack() as stack:
+        started = not args.url
+        if args.url:
+            url, pid = args.url.rstrip("/"), args.pid
+        else:
+            env = {"YOLO3D_MAX_CONCURRENT": str(args.max_concurrent),
+                   "YOLO3D_MAX_QUEUE": str(args.max_queue),
+                   "YOLO3D_RETRY_AFTER_S": str(args.retry_after), "YOLO3D_LOG_LEVEL": "warning"}
+            if args.api_key:
+                env["YOLO3D_API_KEY"] = args.api_key
+            serve_args = ["--provider", args.provider] + (["--model", args.model] if args.model else [])
+            url, proc, _ = stack.enter_context(serve_process(env=env, args=serve_args,
+                                                             ready_timeout=180))
+            pid = proc.pid
         info = httpx.get(f"{url}/v1/model", headers=headers, timeout=30)
         info.raise_for_status()
         info = info.json()
@@ -338,7 +298,7 @@ def main() -> int:
         del pipeline
         limits = info["limits"]
         print(f"model {info['name']} ({info['hash']}) on {info['runtime']}; server {url}"
-              f"{' (started here)' if proc else ''}, pid {pid if pid is not None else 'unknown'}; "
+              f"{' (started here)' if started else ''}, pid {pid if pid is not None else 'unknown'}; "
               f"max_concurrent {limits['max_concurrent']}, max_queue {limits['max_queue']}")
         print("frames: " + ", ".join(f"{f.id} ({f.points} points, {len(f.body)} bytes, "
                                      f"{len(f.want)} detections at {args.score_threshold})"
@@ -348,15 +308,6 @@ def main() -> int:
         print(f"{args.clients} clients, {mode}, timeout {args.timeout:g} s, "
               f"{'no backoff' if args.no_backoff else 'waiting Retry-After after a 503'}")
         out = asyncio.run(run(args, url, pid, headers, frames))
-    finally:
-        if proc is not None:
-            proc.terminate()
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-            log.close()
-            os.unlink(log.name)
 
     t, wall = out["tally"], out["wall"]
     total = len(t.lat200) + len(t.lat503) + len(t.failures)

@@ -1,5 +1,6 @@
 """A real `yolo3d serve` process on a free localhost port, for the tests of the service, the
-client and the Docker image's command."""
+client and the Docker image's command, and for the benchmarks that time a served model (so it
+imports neither pytest nor the test configuration: the benchmarks' environments lack them)."""
 from __future__ import annotations
 
 import contextlib
@@ -14,7 +15,7 @@ import urllib.request
 from pathlib import Path
 from typing import Iterator
 
-from tests.conftest import REPO
+REPO = Path(__file__).resolve().parents[1]
 
 
 def free_port() -> int:
@@ -41,10 +42,11 @@ def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> None:
 
 @contextlib.contextmanager
 def serve_process(env: dict | None = None, args: list[str] | None = None,
-                  cwd: Path | None = None, python: str = sys.executable
-                  ) -> Iterator[tuple[str, subprocess.Popen, Path]]:
+                  cwd: Path | None = None, python: str = sys.executable,
+                  ready_timeout: float = 90.0) -> Iterator[tuple[str, subprocess.Popen, Path]]:
     """Run `python -m yolo3d.cli serve --port P [args]` -> (its base URL, the process, its log
-    file); stopped with SIGTERM (and killed if it lingers) on exit, unless it already ended."""
+    file); stopped with SIGTERM (and killed if it lingers) on exit, unless it already ended.
+    RuntimeError with the end of its log when it exits or is not ready within ready_timeout s."""
     port = free_port()
     full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
     if cwd is None:
@@ -57,7 +59,7 @@ def serve_process(env: dict | None = None, args: list[str] | None = None,
     url = f"http://127.0.0.1:{port}"
     try:
         try:
-            wait_ready(url, proc)
+            wait_ready(url, proc, ready_timeout)
         except RuntimeError as e:
             log.seek(0)
             raise RuntimeError(f"{e}; its output:\n{log.read()[-4000:]}") from None
