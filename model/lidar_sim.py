@@ -48,11 +48,15 @@ class Sensor:
     # * (detect_ref / r)^2. Sets where dark and grazing surfaces stop returning.
     detect_ref: float = 50.0
     detect_scale: float = 0.0035
-    # Reflectance: albedo * (ambient + (1 - ambient) cos) * gain(beam) / (1 + (r/r_half)^3),
+    # Reflectance: albedo * (ambient + (1 - ambient) cos) * gain(beam) / (1 + (r/r_half)^power),
     # minus an offset, plus noise; the offset makes dark far surfaces read 0 as KITTI's do.
+    # KITTI's reflectance collapses to exactly 0 between 35 and 50 m (above the road: 24 % of
+    # the points at 30-40 m, 58 % at 40-50 m, 72 % at 50-60 m in the real frames); a steep
+    # falloff comes close (12 synthetic frames: 11 %, 41 %, 85 %; it was 5 %, 4 %, 8 %).
     refl_ambient: float = 0.8
-    refl_range_half: float = 38.0
-    refl_offset: float = 0.03
+    refl_range_half: float = 33.0
+    refl_range_power: float = 6.0
+    refl_offset: float = 0.04
     refl_noise: float = 0.025
     # The sensor's own car (LiDAR frame): x, y, z extents. Rays that hit it give no point;
     # it shadows the lowest beams ahead and behind as on the KITTI recording car.
@@ -588,7 +592,7 @@ def cast(scene: Scene, sensor: Sensor, rng: np.random.Generator, phase: float | 
 
     beam = ray // sensor.n_columns
     refl = (alb * (sensor.refl_ambient + (1 - sensor.refl_ambient) * cos) * sensor.beam_gain()[beam]
-            / (1.0 + (t / sensor.refl_range_half) ** 3) - sensor.refl_offset
+            / (1.0 + (t / sensor.refl_range_half) ** sensor.refl_range_power) - sensor.refl_offset
             + rng.normal(0.0, sensor.refl_noise, len(t)))
     refl = np.round(np.clip(refl, 0.0, 1.0), 2)  # KITTI stores reflectance in 0.01 steps
     xyz = dirs[ray] * r_noisy[:, None]
