@@ -35,6 +35,16 @@ def test_shipped_bundle_loads():
         b.graph("bf16", "vfe")
 
 
+def test_shipped_bundle_is_the_export_of_the_committed_default_checkpoint():
+    # The model card describes checkpoints/default_fast; a retrained checkpoint committed
+    # without a new export (or the reverse) would make it describe another model.
+    manifest = _manifest(DEFAULT_BUNDLE)
+    checkpoint = DEFAULT_BUNDLE.parents[2] / "checkpoints" / "default_fast" / "last.pt"
+    assert manifest["checkpoint_sha256"] == sha256(checkpoint)
+    assert manifest["name"] == "default-fast"
+    assert set(manifest["config"]["classes"]) == {"Car", "Pedestrian", "Cyclist"}
+
+
 def test_a_changed_byte_is_refused(copy):
     graph = copy / "3dnet.onnx"
     data = bytearray(graph.read_bytes())
