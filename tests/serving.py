@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 import socket
 import subprocess
@@ -38,6 +39,25 @@ def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> None:
             pass
         time.sleep(0.2)
     raise RuntimeError(f"{url} not ready after {timeout} s")
+
+
+def read_answer(s: socket.socket) -> bytes:
+    """The raw HTTP answer on `s`: read until the whole body its Content-Length announces has
+    arrived, or the server closes (or resets) the connection. The socket's timeout bounds it."""
+    data = b""
+    while True:
+        try:
+            chunk = s.recv(65536)
+        except ConnectionResetError:
+            break
+        if not chunk:
+            break
+        data += chunk
+        head, sep, body = data.partition(b"\r\n\r\n")
+        m = re.search(rb"content-length: *(\d+)", head, re.I)
+        if sep and m and len(body) >= int(m.group(1)):
+            break
+    return data
 
 
 @contextlib.contextmanager

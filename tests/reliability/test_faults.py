@@ -46,7 +46,7 @@ from model import kitti
 from server.bundle import DEFAULT_BUNDLE, sha256
 from server.pipeline import Pipeline
 from tests.conftest import REPO, SAMPLE_IDS
-from tests.serving import free_port, serve_process
+from tests.serving import free_port, read_answer, serve_process
 
 KEY = "fault-key"
 AUTH = {"authorization": f"Bearer {KEY}"}
@@ -149,19 +149,7 @@ def _head(url: str, length: int, ctype: str = "application/octet-stream") -> byt
 
 def _read_answer(s: socket.socket) -> tuple[int, dict, bytes]:
     """-> (status, headers, body) of the answer on `s`; the socket's timeout bounds the wait."""
-    data = b""
-    while True:
-        try:
-            chunk = s.recv(65536)
-        except ConnectionResetError:
-            chunk = b""
-        if not chunk:
-            break
-        data += chunk
-        head, sep, body = data.partition(b"\r\n\r\n")
-        m = re.search(rb"content-length: *(\d+)", head, re.I)
-        if sep and m and len(body) >= int(m.group(1)):
-            break
+    data = read_answer(s)
     head, _, body = data.partition(b"\r\n\r\n")
     assert head, "the connection closed without an answer"
     status_line, *header_lines = head.decode().split("\r\n")

@@ -37,7 +37,7 @@ from server.bundle import DEFAULT_BUNDLE, sha256
 from server.pipeline import Pipeline, PipelineResult
 from server.settings import Settings
 from tests.conftest import REPO, SAMPLE_IDS
-from tests.serving import free_port, serve, wait_ready
+from tests.serving import free_port, read_answer, serve, wait_ready
 
 OCTET = {"content-type": "application/octet-stream"}
 KEY = "secret"
@@ -155,19 +155,7 @@ def _raw_http(url: str, head: bytes, body: bytes = b"", timeout: float = 60.0) -
     host, port = url.removeprefix("http://").split(":")
     with socket.create_connection((host, int(port)), timeout=timeout) as s:
         s.sendall(head + body)
-        answer = b""
-        while True:
-            try:
-                chunk = s.recv(65536)
-            except ConnectionResetError:
-                break
-            if not chunk:
-                break
-            answer += chunk
-            header, sep, rest = answer.partition(b"\r\n\r\n")
-            m = re.search(rb"content-length: *(\d+)", header, re.I)
-            if sep and m and len(rest) >= int(m.group(1)):
-                break
+        answer = read_answer(s)
     status = int(answer.split(b" ", 2)[1])
     STATUSES.append(status)
     return status, answer
