@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model import geometry, kitti, pictures  # noqa: E402
 from model.iou import bev_iou_lidar, iou_2d  # noqa: E402
+from model.nms import Detections  # noqa: E402
 from model.results import detections_to_labels, write_results  # noqa: E402
 from server.pipeline import Pipeline  # noqa: E402
 
@@ -43,6 +44,13 @@ def load(fid: str):
     return points, calib, paths.image_size(), objects, boxes, labels[labels.type == "DontCare"].bbox
 
 
+def above(det: Detections, threshold: float) -> Detections:
+    """The detections scoring at least `threshold`. Equal to running the pipeline at that
+    threshold: a box that suppresses another in the NMS always scores higher than it."""
+    keep = det.scores >= threshold
+    return Detections(det.boxes[keep], det.scores[keep], det.classes[keep])
+
+
 def match(box: np.ndarray, cls: str, det, classes: tuple[str, ...]) -> tuple[int, float, bool]:
     """A labelled box (7,) against detections -> (index, BEV IoU, found). found: a detection of
     its class at the loose IoU (the best-scoring one is returned); else the most overlapping
@@ -58,12 +66,12 @@ def match(box: np.ndarray, cls: str, det, classes: tuple[str, ...]) -> tuple[int
     return (j if iou[j] > 0 else -1), float(iou[j]), False
 
 
-def objects_table(pipe: Pipeline, frames) -> list[str]:
+def objects_table(pipe: Pipeline, frames, low: dict[str, Detections]) -> list[str]:
     cfg = pipe.config
     rows = ["| frame | object | distance | points | occluded | best detection (score >= 0.05) "
             "| BEV IoU | found |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for fid, (points, calib, size, objects, boxes, _) in frames.items():
-        det = pipe.detect(points, score_threshold=LOW_SCORE).detections
+        det = above(low[fid], LOW_SCORE)
         inside = geometry.points_in_boxes(points, boxes).sum(axis=0) if len(boxes) else []
         for k, (box, cls) in enumerate(zip(boxes, objects.type)):
             j, iou, found = match(box, cls, det, cfg.classes)
@@ -77,7 +85,8 @@ def objects_table(pipe: Pipeline, frames) -> list[str]:
     return rows
 
 
-def false_positives_table(pipe: Pipeline, frames, thresholds=(0.5, 0.3)) -> list[str]:
+def false_positives_table(pipe: Pipeline, frames, low: dict[str, Detections],
+                          thresholds=(0.5, 0.3)) -> list[str]:
     """Detections in the camera's view that overlap no labelled object; those inside a
     DontCare region are counted apart (KITTI's evaluation ignores them)."""
     cfg = pipe.config
@@ -85,7 +94,7 @@ def false_positives_table(pipe: Pipeline, frames, thresholds=(0.5, 0.3)) -> list
             "| false positives (class: count) |", "| --- | --- | --- | --- | --- | --- |"]
     for fid, (points, calib, size, objects, boxes, dontcare) in frames.items():
         for thr in thresholds:
-            det = pipe.detect(points, score_threshold=thr).detections
+            det = above(low[fid], thr)
             labels = detections_to_labels(det, cfg, calib, size)
             seen = (labels.location[:, 2] > 0) & (labels.bbox[:, 2] > labels.bbox[:, 0])
             hit = (bev_iou_lidar(det.boxes, boxes).max(axis=1) > 0.1 if len(boxes) and len(det)
@@ -100,7 +109,7 @@ def false_positives_table(pipe: Pipeline, frames, thresholds=(0.5, 0.3)) -> list
     return rows
 
 
-def height_probe_table(pipe: Pipeline, frames) -> list[str]:
+def height_probe_table(pipe: Pipeline, frames, low: dict[str, Detections]) -> list[str]:
     """The best same-class score on each labelled object as the whole cloud moves up or down."""
     cfg = pipe.config
     rows = ["| frame | object | z of its bottom | " + " | ".join(f"dz {s:+.1f} m" for s in SHIFTS)
@@ -108,9 +117,12 @@ def height_probe_table(pipe: Pipeline, frames) -> list[str]:
     for fid, (points, calib, size, objects, boxes, _) in frames.items():
         scores = np.zeros((len(boxes), len(SHIFTS)))
         for i, dz in enumerate(SHIFTS):
-            moved = points.copy()
-            moved[:, 2] += dz
-            det = pipe.detect(moved, score_threshold=LOW_SCORE).detections
+            if dz:
+                moved = points.copy()
+                moved[:, 2] += dz
+                det = pipe.detect(moved, score_threshold=LOW_SCORE).detections
+            else:
+                det = above(low[fid], LOW_SCORE)
             for k, (box, cls) in enumerate(zip(boxes, objects.type)):
                 j, _, found = match(box, cls, det, cfg.classes)  # BEV: the shift changes no IoU
                 scores[k, i] = det.scores[j] if found else 0.0
@@ -122,12 +134,13 @@ def height_probe_table(pipe: Pipeline, frames) -> list[str]:
     return rows
 
 
-def draw(pipe: Pipeline, frames, out: Path, threshold: float, stem: str) -> None:
+def draw(pipe: Pipeline, frames, low: dict[str, Detections], out: Path, threshold: float,
+         stem: str) -> None:
     cfg = pipe.config
     with tempfile.TemporaryDirectory() as tmp:
         results = []
         for fid, (points, calib, size, *_rest) in frames.items():
-            det = pipe.detect(points, score_threshold=threshold).detections
+            det = above(low[fid], threshold)
             results.append(detections_to_labels(det, cfg, calib, size))
         write_results(Path(tmp), list(frames), results)
         for fid in frames:
@@ -148,10 +161,13 @@ def main(argv=None) -> None:
     frames = {fid: load(fid) for fid in FRAMES}
     print(f"model {pipe.bundle.manifest.get('name')} ({pipe.runtime}); loose BEV IoU: "
           + ", ".join(f"{c} {v}" for c, v in LOOSE_IOU.items()) + "\n")
+    # One run per frame at the lowest score serves every table and picture (above() cuts it).
+    low = {fid: pipe.detect(f[0], score_threshold=min(LOW_SCORE, args.threshold)).detections
+           for fid, f in frames.items()}
     for table in (objects_table, false_positives_table, height_probe_table):
-        print("\n".join(table(pipe, frames)) + "\n")
+        print("\n".join(table(pipe, frames, low)) + "\n")
     if args.pictures:
-        draw(pipe, frames, args.pictures, args.threshold, args.stem)
+        draw(pipe, frames, low, args.pictures, args.threshold, args.stem)
 
 
 if __name__ == "__main__":
