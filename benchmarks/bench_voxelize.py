@@ -9,6 +9,9 @@ an order that rotates from round to round), it times:
 - spconv:  spconv.pytorch.utils.PointToVoxel on CPU (crop, group, first T points per voxel,
            4 raw features), then model.voxelize.point_features on its output, so both columns
            produce the same (V, T, 7) features. Its two parts are also reported apart.
+- numpy alone: the same function frame after frame with nothing in between, in a fresh
+           process that has loaded only NumPy: how a server or the training loader calls it.
+           If the allocator hands memory back between frames, the page faults show here.
 - floor:   the memory traffic of the job and nothing else: copying the frame's points once and
            writing an output-sized array once, into buffers allocated beforehand.
 Medians over all rounds and frames, in ms per frame, one thread, with the minor page faults per
@@ -25,8 +28,10 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -62,7 +67,35 @@ def cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv) -> dict:
+def time_alone(preset: str, frames: list[np.ndarray], rounds: int) -> tuple[float, float]:
+    """voxelize frame after frame with nothing in between -> (median ms, page faults per frame)."""
+    cfg = get_config(preset)
+    for pts in frames:  # warm-up
+        voxelize(pts, cfg)
+    times = []
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(rounds):
+        for pts in frames:
+            t0 = time.perf_counter()
+            voxelize(pts, cfg)
+            times.append(time.perf_counter() - t0)
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+    return 1e3 * float(np.median(times)), faults / (rounds * len(frames))
+
+
+def alone_in_a_fresh_process(preset: str, kitti_root: Path, rounds: int) -> tuple[float, float]:
+    """time_alone in a new Python that has imported nothing but NumPy and the voxelizer: what
+    the allocator does between frames depends on what the process did before, and in this one
+    spconv and torch have already grown the heap."""
+    out = subprocess.run([sys.executable, __file__, "--alone", preset, "--kitti-root",
+                          str(kitti_root), "--rounds", str(rounds)],
+                         capture_output=True, text=True, check=True).stdout
+    ms, faults = json.loads(out.strip().splitlines()[-1])
+    return ms, faults
+
+
+def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv,
+                 kitti_root: Path) -> dict:
     cfg = get_config(preset)
     t = cfg.max_points_per_voxel
     variants = {}
@@ -141,6 +174,8 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv) -> 
     if spconv[0] is not None:
         med.update({name: 1e3 * float(np.median(v)) for name, v in parts.items()})
     per_frame = {name: f / (rounds * len(frames)) for name, f in faults.items()}
+    med["numpy alone"], per_frame["numpy alone"] = alone_in_a_fresh_process(preset, kitti_root,
+                                                                            rounds)
     return {"config": cfg, "median_ms": med, "voxels": counts, "faults": per_frame,
             "points": [len(p) for p in frames]}
 
@@ -151,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="KITTI layout with training/velodyne/*.bin (default: %(default)s)")
     ap.add_argument("--rounds", type=int, default=100, help="rounds over all frames (default 100)")
     ap.add_argument("--presets", nargs="+", default=["paper", "fast"])
+    ap.add_argument("--alone", metavar="PRESET", help=argparse.SUPPRESS)  # the child process
     args = ap.parse_args(argv)
 
     ids = frame_ids(args.kitti_root)
@@ -158,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no velodyne frames under {args.kitti_root}/training/velodyne", file=sys.stderr)
         return 2
     frames = [read_velodyne(FramePaths(args.kitti_root, i).velodyne) for i in ids]
+    if args.alone:
+        print(json.dumps(time_alone(args.alone, frames, args.rounds)))
+        return 0
     spconv = load_spconv()
 
     load0 = os.getloadavg()
@@ -174,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
               f"torch {spconv[0].__version__}")
     print(f"# load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
 
-    results = [bench_preset(p, frames, args.rounds, spconv) for p in args.presets]
+    results = [bench_preset(p, frames, args.rounds, spconv, args.kitti_root)
+               for p in args.presets]
     load1 = os.getloadavg()
 
     for res in results:
@@ -189,7 +229,9 @@ def main(argv: list[str] | None = None) -> int:
         print("| variant | median ms / frame | vs numpy | page faults / frame |")
         print("| --- | ---: | ---: | ---: |")
         flt = res["faults"]
-        rows = [("numpy voxelize (all of it)", med["numpy"], flt["numpy"])]
+        rows = [("numpy voxelize (all of it)", med["numpy"], flt["numpy"]),
+                ("  the same, alone in a loop in a fresh process", med["numpy alone"],
+                 flt["numpy alone"])]
         if spconv[0] is not None:
             rows += [("spconv PointToVoxel + point_features", med["spconv+features"],
                       flt["spconv+features"]),

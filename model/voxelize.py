@@ -43,11 +43,13 @@ from model.config import Config
 
 # Points per row of the range test: the comparison runs over rows of this many points so that
 # NumPy's inner loop is long and vectorised instead of 4 values long.
-_BLOCK = 64
+_BLOCK = 4096
 # A sort key packs voxel index | hash | point index into 64 bits; below this many hash bits the
 # ties between distinct points would be frequent enough that the exact (slower) order is used.
 _MIN_HASH_BITS = 16
 _U64 = (1 << 64) - 1
+# One output row, x, y, z, r, x - vx, y - vy, z - vz, as a single item.
+_ROW = np.dtype((np.void, 7 * 4))
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,9 +170,9 @@ def point_features(voxels4: np.ndarray, num_points: np.ndarray) -> np.ndarray:
     num = np.asarray(num_points).astype(np.int64)
     if num.shape != (v,) or (v and (num.min() < 1 or num.max() > t)):
         raise ValueError(f"num_points must be ({v},) with values in 1..{t}")
-    valid = np.take(_slot_valid(t), num, axis=0).reshape(-1)
+    valid = _slot_mask(num, t)
     kept = voxels4.reshape(-1).view(np.complex128)[valid]
-    return _features(kept, num, t)
+    return _features(kept, num, t, valid)
 
 
 # ---- stages ------------------------------------------------------------------------------
@@ -227,16 +229,17 @@ def _range_bounds(config: Config) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _columnwise(ufunc, a: np.ndarray, col: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """out = ufunc(a, col) for a (n, 4) array and a per-column (4,) vector. The bulk runs as rows of
+    """out = ufunc(a, col) for a (n, 4) array and a per-column (4,) vector. It runs over rows of
     _BLOCK points against the vector tiled _BLOCK times, so NumPy's inner loop is long and
-    vectorised instead of 4 values long; only the last n % _BLOCK points broadcast."""
+    vectorised instead of 4 values long; the last n % _BLOCK points use the start of the same
+    tiled vector."""
     n = len(a)
     n_main = n - n % _BLOCK
+    tiled = np.tile(col, _BLOCK)
     if n_main:
-        ufunc(a[:n_main].reshape(-1, 4 * _BLOCK), np.tile(col, _BLOCK),
-              out=out[:n_main].reshape(-1, 4 * _BLOCK))
+        ufunc(a[:n_main].reshape(-1, 4 * _BLOCK), tiled, out=out[:n_main].reshape(-1, 4 * _BLOCK))
     if n_main < n:
-        ufunc(a[n_main:], col, out=out[n_main:])
+        ufunc(a[n_main:].reshape(-1), tiled[: 4 * (n - n_main)], out=out[n_main:].reshape(-1))
     return out
 
 
@@ -385,17 +388,19 @@ def _cap(counts: np.ndarray, key_voxel: np.ndarray, config: Config) -> np.ndarra
     return best
 
 
-def _slot_valid(t: int) -> np.ndarray:
-    """(T + 1, T) bool: row n marks the first n slots, a lookup by num_points."""
-    return np.arange(t)[None, :] < np.arange(t + 1)[:, None]
+def _slot_mask(num: np.ndarray, t: int) -> np.ndarray:
+    """num (V,) in 0..T -> (V * T,) bool: slot s of voxel v holds a point iff s < num[v]."""
+    table = np.arange(t)[None, :] < np.arange(t + 1)[:, None]  # row n marks the first n slots
+    return np.take(table, num, axis=0).reshape(-1)
 
 
-def _features(kept: np.ndarray, num: np.ndarray, t: int) -> np.ndarray:
+def _features(kept: np.ndarray, num: np.ndarray, t: int, valid: np.ndarray | None = None
+              ) -> np.ndarray:
     """Kept points (K,) as items, grouped by voxel in slot order, num (V,) with sum K -> (V, T, 7).
 
-    Everything is computed on the K kept points; the padded output is written once, by one gather
-    whose pad slots all read a zero row. Few and small temporaries: fresh pages cost more here
-    than arithmetic.
+    valid (V * T,) bool, which slots hold a point, when the caller has it already. Everything is
+    computed on the K kept points; the output is zeroed and the K rows are written into it by one
+    boolean assignment. Few and small temporaries: fresh pages cost more here than arithmetic.
     """
     v = len(num)
     k = len(kept)
@@ -408,30 +413,24 @@ def _features(kept: np.ndarray, num: np.ndarray, t: int) -> np.ndarray:
     centroid = np.zeros((v, 4), dtype=np.float32)
     for axis in range(3):
         centroid[:, axis] = np.bincount(voxel_of, pts[:, axis], v) / num
-    offsets = np.empty(k + 1, dtype=np.complex128)
-    np.take(centroid.reshape(-1).view(np.complex128), voxel_of, out=offsets[:k], mode="clip")
-    offsets[k] = 0
+    offsets = np.take(centroid.reshape(-1).view(np.complex128), voxel_of)
     del voxel_of
-    off = offsets[:k].view(np.float32)
+    off = offsets.view(np.float32)
     np.subtract(pts.reshape(-1), off, out=off)
 
-    # Each output row is 7 floats, written as two 16-byte items: floats 4..7 from [x - vx,
-    # y - vy, z - vz, *], whose last float spills into the next row, then floats 0..3 from
-    # [x, y, z, r], which overwrite the spill. Row K is zero: every pad slot reads it.
-    rows = np.empty((k + 1) * 7 + 1, dtype=np.float32)
-    np.ndarray((k + 1,), np.complex128, rows, offset=16, strides=(28,))[...] = offsets
+    # Each 7-float row is written as two 16-byte items: floats 4..7 from [x - vx, y - vy,
+    # z - vz, *], whose last float spills into the next row (or the spare float at the end),
+    # then floats 0..3 from [x, y, z, r], which overwrite the spill.
+    rows = np.empty(k * 7 + 1, dtype=np.float32)
+    np.ndarray((k,), np.complex128, rows, offset=16, strides=(28,))[...] = offsets
     del offsets, off
-    raw = np.ndarray((k + 1,), np.complex128, rows, offset=0, strides=(28,))
-    raw[:k] = kept
-    raw[k] = 0
-
-    # Row n of the table: slot s reads point start + s if s < n, else past the end, which
-    # mode="clip" maps to the zero row K.
-    table = np.where(_slot_valid(t), np.arange(t)[None, :], k + 1)
-    gather = np.take(table, num, axis=0)
-    gather += (np.cumsum(num) - num)[:, None]
-    np.take(rows[: (k + 1) * 7].reshape(k + 1, 7), gather.reshape(-1), axis=0, mode="clip",
-            out=out.reshape(v * t, 7))
+    np.ndarray((k,), np.complex128, rows, offset=0, strides=(28,))[...] = kept
+    # A 28-byte void item is one whole row: the assignment copies the points of a voxel as one
+    # run, into zeros (a memset is cheaper than gathering a zero row into every pad slot).
+    if valid is None:
+        valid = _slot_mask(num, t)
+    out.fill(0)
+    out.reshape(-1).view(_ROW)[valid] = rows[:-1].view(_ROW)
     return out
 
 

@@ -175,6 +175,30 @@ def test_paper_range_borders():
     assert v.coords.tolist() == [[0, 0, 0], [d - 1, h - 1, w - 1]]
 
 
+@pytest.mark.parametrize("n", [1, vz._BLOCK - 1, vz._BLOCK, vz._BLOCK + 1, 3 * vz._BLOCK + 17])
+def test_range_test_is_the_same_in_the_blocks_and_the_remainder(n):
+    """The range test runs over rows of _BLOCK points and then the remainder: on either side of
+    a block, every point gets the verdict of a plain per-point comparison with the borders."""
+    cfg = small()
+    rng = np.random.default_rng(n)
+    pts = np.column_stack([rng.uniform(-1, 5, n), rng.uniform(-3, 3, n),
+                           rng.uniform(-1.5, 1.5, n), rng.uniform(0, 1, n)]).astype(np.float32)
+    # Points exactly on the borders, and non-finite values, anywhere in the blocks.
+    pts[rng.random(n) < 0.1, 0] = 4.0
+    pts[rng.random(n) < 0.1, 1] = -2.0
+    pts[rng.random(n) < 0.05, 3] = np.nan
+    pts[rng.random(n) < 0.05, 2] = -np.inf
+    lows = np.array([cfg.x_range[0], cfg.y_range[0], cfg.z_range[0]])
+    highs = np.array([cfg.x_range[1], cfg.y_range[1], cfg.z_range[1]])
+    xyz = pts[:, :3].astype(np.float64)
+    expected = ((xyz >= lows) & (xyz < highs)).all(axis=1) & np.isfinite(pts[:, 3])
+    got = vz._in_range(pts, *vz._range_bounds(cfg))
+    assert got.shape == (n,) and np.array_equal(got, expected)
+    v = voxelize(pts, cfg)
+    assert v.points_in_range == expected.sum()
+    assert v.points_nonfinite == (~np.isfinite(pts)).any(axis=1).sum()
+
+
 def test_nonfinite_points_are_dropped_and_counted():
     good = cloud([[0.5, 0.5, 0.5, 0.1], [0.6, 0.4, 0.5, 0.2], [2.5, -1.5, -0.5, 0.3]])
     bad = cloud([
