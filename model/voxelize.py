@@ -429,7 +429,7 @@ def _features(kept: np.ndarray, num: np.ndarray, t: int, valid: np.ndarray | Non
     # run, into zeros (a memset is cheaper than gathering a zero row into every pad slot).
     if valid is None:
         valid = _slot_mask(num, t)
-    out.fill(0)
+    out.reshape(-1).view(np.uint8).fill(0)  # a byte fill is a memset; a float32 fill is not
     out.reshape(-1).view(_ROW)[valid] = rows[:-1].view(_ROW)
     return out
 
