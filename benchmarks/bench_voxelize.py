@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.common import cpu_name  # noqa: E402
 from model.config import get_config  # noqa: E402
 from model.kitti import FramePaths, frame_ids, read_velodyne  # noqa: E402
 from model.voxelize import point_features, voxelize  # noqa: E402
@@ -55,16 +56,6 @@ def load_spconv():
         return None, f"{type(e).__name__}: {e}"
     torch.set_num_threads(1)
     return torch, PointToVoxel
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def time_alone(preset: str, frames: list[np.ndarray], rounds: int) -> tuple[float, float]:

@@ -1,7 +1,9 @@
-"""What several benchmarks print or start: the load average, a served model (tests/serving.py)."""
+"""What several benchmarks print: the load average, the CPU's name."""
 from __future__ import annotations
 
 import os
+import platform
+from pathlib import Path
 
 
 def load_average() -> str:
@@ -10,3 +12,14 @@ def load_average() -> str:
         return " ".join(f"{v:.2f}" for v in os.getloadavg())
     except OSError:
         return "n/a"
+
+
+def cpu_name() -> str:
+    """The CPU's model name from /proc/cpuinfo, else what `platform` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"

@@ -39,6 +39,9 @@ DEFAULT_ANCHORS: tuple[Anchor, ...] = (
 )
 
 
+TRAIN_PRECISIONS = ("auto", "fp32", "mixed")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """How the detector is trained (SPEC section 4): optimiser, schedule, augmentation."""
@@ -51,6 +54,9 @@ class TrainConfig:
     grad_clip: float = 10.0  # max global gradient norm
     workers: int = 2  # DataLoader worker processes
     val_every: int = 1  # epochs between validations
+    # fp32; mixed (autocast: float16 with loss scaling on CUDA, bfloat16 on a CPU); or auto:
+    # mixed on CUDA, fp32 on a CPU (what every run before this option did).
+    precision: str = "auto"
     crop_to_fov: bool = True  # KITTI labels only the camera's view: train on what is labelled
     # Augmentation (VoxelNet's).
     flip_probability: float = 0.5
@@ -112,6 +118,9 @@ class Config:
             raise ValueError(f"no anchor for classes {sorted(missing)}")
         if self.max_points_per_voxel < 1 or self.max_voxels < 1:
             raise ValueError("max_points_per_voxel and max_voxels must be >= 1")
+        if self.train.precision not in TRAIN_PRECISIONS:
+            raise ValueError(f"train.precision must be one of {', '.join(TRAIN_PRECISIONS)}, "
+                             f"got {self.train.precision!r}")
 
     # ---- derived sizes -------------------------------------------------------------------
     @property

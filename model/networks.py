@@ -7,12 +7,24 @@ stack) and 3DNet (a YOLOv2-style CNN over the bird's-eye view), plus the scatter
 """
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
 from torch import nn
 
 from model.config import Config
+
+
+def full_precision(device_type: str) -> contextlib.AbstractContextManager:
+    """Autocast off, for the layers that need float32 under mixed precision (a no-op outside
+    autocast, so exported graphs are unchanged). The FLN reads absolute coordinates: bfloat16
+    keeps 8 significant bits, which at 35 to 70 m is 0.25 to 0.5 m, more than a voxel."""
+    try:
+        on = torch.is_autocast_enabled(device_type)
+    except RuntimeError:  # a device autocast does not know (meta, for shape inference)
+        on = False
+    return torch.autocast(device_type, enabled=False) if on else contextlib.nullcontext()
 
 
 def point_mask(num_points: torch.Tensor, t: int) -> torch.Tensor:
@@ -138,8 +150,11 @@ class ThreeDNet(nn.Module):
             self.head.bias[7::per_anchor].fill_(-math.log(9.0))
 
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
-        """grid (B, C*D, H, W) -> head (B, B_a*(8+K), H/s, W/s)."""
-        return self.head(self.body(grid))
+        """grid (B, C*D, H, W) -> head (B, B_a*(8+K), H/s, W/s) float32."""
+        x = self.body(grid)
+        # The 1x1 head is a sliver of the cost, and box offsets and logits keep float32 there.
+        with full_precision(x.device.type):
+            return self.head(x if x.dtype == torch.float32 else x.float())  # no Cast in ONNX
 
 
 class Yolo3D(nn.Module):
@@ -154,5 +169,6 @@ class Yolo3D(nn.Module):
     def forward(self, voxels: torch.Tensor, num_points: torch.Tensor, coords: torch.Tensor,
                 batch_size: int) -> torch.Tensor:
         """voxels (N, T, 7), num_points (N,), coords (N, 4) b,z,y,x -> head (B, ., H/s, W/s)."""
-        features = self.fln(voxels, num_points)
+        with full_precision(voxels.device.type):
+            features = self.fln(voxels, num_points)
         return self.net(scatter_to_bev(features, coords, batch_size, self.config))

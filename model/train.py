@@ -19,6 +19,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -68,6 +69,44 @@ def lr_at(step: int, total: int, config: Config) -> float:
         return t.lr * (0.1 + 0.9 * step / warm)
     progress = min(1.0, (step - warm) / max(1, total - warm))
     return t.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def forward_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The dtype autocast runs the networks in for config.train.precision on this device, or
+    None for plain fp32. Loss and optimiser stay fp32 either way."""
+    if precision == "fp32" or (precision == "auto" and device.type != "cuda"):
+        return None
+    return torch.float16 if device.type == "cuda" else torch.bfloat16
+
+
+def train_step(net: nn.Module, optimizer, scaler, batch: dict, anchors: np.ndarray,
+               config: Config, device: torch.device, amp_dtype: torch.dtype | None
+               ) -> dict[str, float]:
+    """One optimiser step on a collated batch -> the loss terms (floats). net may be the DDP
+    wrapper; the networks run under autocast when amp_dtype is set, the loss in float32."""
+    with torch.autocast(device_type=device.type, dtype=amp_dtype or torch.float32,
+                        enabled=amp_dtype is not None):
+        head = net(batch["voxels"].to(device), batch["num_points"].to(device),
+                   batch["coords"].to(device), batch["batch_size"])
+    ignore = batch_ignore(head, batch, anchors, config).to(device)
+    terms = yolo_loss(head.float(), batch["obj"].to(device), batch["box"].to(device),
+                      batch["cls"].to(device), ignore, config)
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(terms["total"]).backward()
+    scaler.unscale_(optimizer)
+    nn.utils.clip_grad_norm_(net.parameters(), config.train.grad_clip)
+    scaler.step(optimizer)
+    scaler.update()
+    return {k: float(v.detach()) for k, v in terms.items()}
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether oneDNN runs bfloat16 natively here (AVX512-BF16 or AMX); without it bfloat16
+    is emulated and slower than fp32. A private torch probe, so any failure reads as no."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except Exception:
+        return False
 
 
 def batch_ignore(head: torch.Tensor, batch: dict, anchors: np.ndarray, config: Config) -> torch.Tensor:
@@ -213,8 +252,10 @@ def train(config: Config, opts: RunOptions) -> dict:
     if opts.resume:
         state = load_checkpoint(out / "last.pt", device)
         config = Config.from_dict(state["config"])  # a resumed run keeps its own config...
-        if "epochs" in opts.extra:  # ...unless told to run longer
-            config = config.replace(train=dataclasses.replace(config.train, epochs=opts.extra["epochs"]))
+        # ...unless told to run longer, or in another precision (the hardware may have changed).
+        resumable = {k: opts.extra[k] for k in ("epochs", "precision") if k in opts.extra}
+        if resumable:
+            config = config.replace(train=dataclasses.replace(config.train, **resumable))
         start_epoch, step, best, history = state["epoch"], state["step"], state["best"], state["history"]
         if is_main:  # an interrupted epoch logged steps the checkpoint never saw: they are redone
             _drop_rows_after(out / "steps.csv", "step", step)
@@ -228,11 +269,18 @@ def train(config: Config, opts: RunOptions) -> dict:
     model = Yolo3D(config).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.train.lr,
                                   weight_decay=config.train.weight_decay)
-    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda")
+    amp_dtype = forward_dtype(config.train.precision, device)
+    if amp_dtype == torch.bfloat16 and not cpu_has_native_bf16() and is_main:
+        warnings.warn("precision mixed: this CPU has no native bfloat16 (AVX512-BF16 or AMX), "
+                      "so it is emulated and slower than fp32", stacklevel=2)
+    # Loss scaling keeps small float16 gradients from flushing to zero; bfloat16 has float32's
+    # exponent range and needs none.
+    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
-        scaler.load_state_dict(state["scaler"])
+        if scaler.is_enabled() and state["scaler"]:  # empty when saved by a disabled scaler
+            scaler.load_state_dict(state["scaler"])
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
     per_rank = math.ceil(len(dataset) / world)
@@ -273,20 +321,7 @@ def train(config: Config, opts: RunOptions) -> dict:
             lr = lr_at(step, total_steps, config)
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            with torch.autocast(device_type=device.type, dtype=torch.float16,
-                                enabled=device.type == "cuda"):
-                head = net(batch["voxels"].to(device), batch["num_points"].to(device),
-                           batch["coords"].to(device), batch["batch_size"])
-            ignore = batch_ignore(head, batch, anchors, config).to(device)
-            terms = yolo_loss(head.float(), batch["obj"].to(device), batch["box"].to(device),
-                              batch["cls"].to(device), ignore, config)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(terms["total"]).backward()
-            scaler.unscale_(optimizer)
-            nn.utils.clip_grad_norm_(model.parameters(), config.train.grad_clip)
-            scaler.step(optimizer)
-            scaler.update()
-            values = {k: float(v.detach()) for k, v in terms.items()}
+            values = train_step(net, optimizer, scaler, batch, anchors, config, device, amp_dtype)
             for k in LOSS_TERMS:
                 sums[k] += values[k]
             n_steps += 1
@@ -298,6 +333,7 @@ def train(config: Config, opts: RunOptions) -> dict:
 
         row = {"epoch": epoch + 1, "step": step, "lr": lr_at(step, total_steps, config),
                "seconds": round(time.time() - t0, 1),
+               "precision": str(amp_dtype).removeprefix("torch.") if amp_dtype else "float32",
                **{k: sums[k] / max(1, n_steps) for k in LOSS_TERMS}}
         if device.type == "cuda":  # what the next run's batch size can be chosen from
             row["gpu_max_mem_gb"] = round(torch.cuda.max_memory_allocated(device) / 1e9, 2)

@@ -34,3 +34,18 @@ def test_version_and_unknown_command():
     assert r.returncode == 0 and r.stdout.startswith("yolo3d ")
     r = _yolo3d("frobnicate")
     assert r.returncode == 2 and "invalid choice" in r.stderr
+
+
+def test_train_flags_reach_the_config(tmp_path):
+    """The preset, then --config, then explicit flags: --precision lands in train.precision."""
+    from yolo3d.cli import _train_config, build_parser
+
+    (tmp_path / "c.json").write_text('{"train": {"lr": 0.001, "precision": "fp32"}}')
+    args = build_parser().parse_args(["train", "--data", "d", "--out", "o", "--config",
+                                      str(tmp_path / "c.json"), "--precision", "mixed",
+                                      "--epochs", "3"])
+    config, overrides = _train_config(args)
+    assert config.train.precision == "mixed" and config.train.lr == 0.001
+    assert overrides == {"epochs": 3, "precision": "mixed"}
+    r = _yolo3d("train", "--data", "d", "--out", str(tmp_path / "o"), "--precision", "fp16")
+    assert r.returncode == 2 and "invalid choice: 'fp16'" in r.stderr

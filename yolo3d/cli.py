@@ -75,7 +75,8 @@ def _train_config(args: argparse.Namespace):
         config = Config.from_dict({**base, **overrides, "train": train})
     train_over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
                                     ("lr", args.lr), ("workers", args.workers),
-                                    ("val_every", args.val_every)) if v is not None}
+                                    ("val_every", args.val_every),
+                                    ("precision", args.precision)) if v is not None}
     if train_over:
         config = config.replace(train=dataclasses.replace(config.train, **train_over))
     if args.seed is not None:
@@ -231,10 +232,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--workers", type=int, default=None, help="DataLoader worker processes")
     p.add_argument("--val-every", type=int, default=None, help="validate every K epochs")
+    p.add_argument("--precision", choices=("auto", "fp32", "mixed"), default=None,
+                   help="mixed: autocast, float16 with loss scaling on CUDA, bfloat16 on a CPU "
+                        "(about 1.8x faster per step on a CPU with AMX); auto (default): mixed "
+                        "on CUDA, fp32 on a CPU")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last.pt, exactly as it was configured "
-                        "(an explicit --epochs extends it)")
+                        "(an explicit --epochs extends it, an explicit --precision changes it)")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
     p.add_argument("--max-train-frames", type=int, default=None, help="use only the first N train frames")
     p.add_argument("--max-val-frames", type=int, default=None, help="use only the first N val frames")

@@ -119,3 +119,43 @@ def test_parameter_counts_match_model_info(preset):
     with torch.device("meta"):
         model = Yolo3D(cfg)
     assert sum(p.numel() for p in model.parameters()) == sum(r.params for r in layer_table(cfg))
+
+
+def test_mixed_precision_runs_3dnet_in_bfloat16_and_keeps_fln_and_head_in_float32():
+    """Under CPU autocast the convolutions of 3DNet's body run in bfloat16, while the FLN (which
+    reads absolute coordinates) and the 1x1 head stay float32: the FLN's output is the very one
+    of a float32 pass."""
+    cfg = get_config("fast")
+    small = cfg.replace(x_range=(0.0, 64 * cfg.voxel_size[0]), y_range=(0.0, 64 * cfg.voxel_size[1]))
+    torch.manual_seed(0)
+    model = Yolo3D(small).eval()
+    w, h, d = small.grid_size
+    vox, num, _ = _voxels(n=30, t=cfg.max_points_per_voxel)
+    vox[..., :3] *= 30.0  # coordinates as far out as the range: bfloat16 would round them
+    coords = torch.stack([torch.zeros(30, dtype=torch.long), torch.randint(0, d, (30,)),
+                          torch.randint(0, h, (30,)), torch.randint(0, w, (30,))], dim=1)
+    seen = {}
+
+    def record(name):
+        def hook(module, inputs, output):
+            seen.setdefault(name, output.dtype)
+        return hook
+
+    hooks = [m.register_forward_hook(record(name))
+             for name, m in (("fln", model.fln), ("body_conv", model.net.body[0]),
+                             ("head", model.net.head))]
+    with torch.no_grad():
+        ref_features = model.fln(vox, num)
+        ref_head = model(vox, num, coords, batch_size=1)
+        seen.clear()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            head = model(vox, num, coords, batch_size=1)
+            features = model.fln(vox, num)  # called alone, it is autocast's like any module
+    for hk in hooks:
+        hk.remove()
+    assert seen == {"fln": torch.float32, "body_conv": torch.bfloat16, "head": torch.float32}
+    assert head.dtype == torch.float32 and torch.isfinite(head).all()
+    assert features.dtype == torch.bfloat16 and torch.equal(ref_features, model.fln(vox, num))
+    # bfloat16 keeps about 3 significant digits: close to the float32 pass, not equal to it.
+    assert not torch.equal(head, ref_head)
+    torch.testing.assert_close(head, ref_head, atol=0.1, rtol=0.05)

@@ -17,7 +17,8 @@ from model import kitti
 from model.config import get_config
 from model.dataset import KittiDataset, collate, load_frame
 from model.synthetic import generate_dataset
-from model.train import RunOptions, load_checkpoint, lr_at, model_from_checkpoint, train
+from model.train import (RunOptions, forward_dtype, load_checkpoint, lr_at,
+                         model_from_checkpoint, train)
 from tests.conftest import REPO
 
 
@@ -42,14 +43,19 @@ def small_config(epochs: int, lr: float = 5e-3, augment: bool = False):
     return cfg.replace(train=t)
 
 
-def test_it_learns_to_detect_the_cars_it_saw(tiny_data, tmp_path):
-    row = train(small_config(epochs=100), RunOptions(data=tiny_data, out=tmp_path, progress=False))
+@pytest.mark.parametrize("precision", ["fp32", "mixed"])
+def test_it_learns_to_detect_the_cars_it_saw(tiny_data, tmp_path, precision):
+    cfg = small_config(epochs=100)
+    cfg = cfg.replace(train=dataclasses.replace(cfg.train, precision=precision))
+    row = train(cfg, RunOptions(data=tiny_data, out=tmp_path, progress=False))
+    # mixed on a CPU is bfloat16 autocast (3DNet's body; the FLN and the head stay float32).
+    assert row["precision"] == {"fp32": "float32", "mixed": "bfloat16"}[precision]
     # R40 with n counting ground truths tops out at (n - 1) / 40 (the devkit keeps one precision
     # sample per true positive): these frames hold 22 moderate cars, so 52.5 is perfect. An
     # untrained or broken model scores 0; a target or loss bug cannot get near 35.
     assert row["bev_R40_moderate"] >= 35.0, row
-    # 3.1 on these frames (almost all of it the objectness of the few cars with a handful of
-    # points); the first epoch is above 50.
+    # 3.1 on these frames in fp32, 1.8 in mixed (almost all of it the objectness of the few cars
+    # with a handful of points); the first epoch is above 50. AP_BEV: 38.3 and 39.4.
     assert row["total"] < 4.0
     history = list(csv.DictReader(open(tmp_path / "metrics.csv")))
     assert len(history) == 100 and float(history[0]["total"]) > 5 * float(history[-1]["total"])
@@ -79,6 +85,24 @@ def test_resume_continues_exactly(tiny_data, tmp_path):
     logged = [[r["epoch"], r["step"], r["total"]] for r in csv.DictReader(open(tmp_path / "b" / "steps.csv"))]
     assert logged == [[r["epoch"], r["step"], r["total"]]
                       for r in csv.DictReader(open(tmp_path / "a" / "steps.csv"))]
+
+
+def test_precision_choice_and_a_resume_that_changes_it(tiny_data, tmp_path):
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert forward_dtype("auto", cpu) is None and forward_dtype("fp32", cuda) is None
+    assert forward_dtype("mixed", cpu) == torch.bfloat16
+    assert forward_dtype("auto", cuda) == forward_dtype("mixed", cuda) == torch.float16
+    with pytest.raises(ValueError, match="train.precision must be one of auto, fp32, mixed"):
+        get_config("fast").replace(train=dataclasses.replace(get_config("fast").train,
+                                                             precision="fp16"))
+    # A run started in fp32 on a CPU continues in mixed precision when told so on resume.
+    opts = dict(data=tiny_data, out=tmp_path, progress=False, steps_per_epoch=1, max_val_frames=1)
+    train(small_config(epochs=1), RunOptions(**opts))
+    train(small_config(epochs=1), RunOptions(**opts, resume=True,
+                                             extra={"epochs": 2, "precision": "mixed"}))
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert [r["precision"] for r in rows] == ["float32", "bfloat16"]
+    assert load_checkpoint(tmp_path / "last.pt")["config"]["train"]["precision"] == "mixed"
 
 
 def test_checkpoint_loads_weights_only_and_refuses_others(tiny_data, tmp_path):
