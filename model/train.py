@@ -18,6 +18,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -273,6 +274,10 @@ def train(config: Config, opts: RunOptions) -> dict:
     if amp_dtype == torch.bfloat16 and not cpu_has_native_bf16() and is_main:
         warnings.warn("precision mixed: this CPU has no native bfloat16 (AVX512-BF16 or AMX), "
                       "so it is emulated and slower than fp32", stacklevel=2)
+    if (config.train.precision == "auto" and device.type == "cpu" and is_main and opts.progress
+            and cpu_has_native_bf16()):
+        print("yolo3d train: fp32 on this CPU, which runs bfloat16 natively: --precision mixed "
+              "trains about 1.4x faster (docs/training.md, Mixed precision)", file=sys.stderr)
     # Loss scaling keeps small float16 gradients from flushing to zero; bfloat16 has float32's
     # exponent range and needs none.
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)

@@ -17,8 +17,8 @@ from model import kitti
 from model.config import get_config
 from model.dataset import KittiDataset, collate, load_frame
 from model.synthetic import generate_dataset
-from model.train import (RunOptions, forward_dtype, load_checkpoint, lr_at,
-                         model_from_checkpoint, train)
+from model.train import (RunOptions, cpu_has_native_bf16, forward_dtype, load_checkpoint,
+                         lr_at, model_from_checkpoint, train)
 from tests.conftest import REPO
 
 
@@ -87,7 +87,7 @@ def test_resume_continues_exactly(tiny_data, tmp_path):
                       for r in csv.DictReader(open(tmp_path / "a" / "steps.csv"))]
 
 
-def test_precision_choice_and_a_resume_that_changes_it(tiny_data, tmp_path):
+def test_precision_choice_and_a_resume_that_changes_it(tiny_data, tmp_path, capsys):
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert forward_dtype("auto", cpu) is None and forward_dtype("fp32", cuda) is None
     assert forward_dtype("mixed", cpu) == torch.bfloat16
@@ -96,8 +96,11 @@ def test_precision_choice_and_a_resume_that_changes_it(tiny_data, tmp_path):
         get_config("fast").replace(train=dataclasses.replace(get_config("fast").train,
                                                              precision="fp16"))
     # A run started in fp32 on a CPU continues in mixed precision when told so on resume.
-    opts = dict(data=tiny_data, out=tmp_path, progress=False, steps_per_epoch=1, max_val_frames=1)
+    opts = dict(data=tiny_data, out=tmp_path, steps_per_epoch=1, max_val_frames=1)
     train(small_config(epochs=1), RunOptions(**opts))
+    # fp32 by default on a CPU; where bfloat16 is native, the run says how to go faster.
+    assert ("--precision mixed trains" in capsys.readouterr().err) == cpu_has_native_bf16()
+    opts["progress"] = False
     train(small_config(epochs=1), RunOptions(**opts, resume=True,
                                              extra={"epochs": 2, "precision": "mixed"}))
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
