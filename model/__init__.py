@@ -1,2 +1,3 @@
-"""The detector. NumPy core (torch-free): config, kitti, geometry, synthetic world, evaluation,
-pictures. Torch parts (networks, targets, loss, training) come with the model issue."""
+"""The detector, one module per step. NumPy core (torch-free, what the server uses): config,
+kitti, geometry, voxelize, coding, targets, iou, nms, evaluation, results, synthetic world,
+pictures. Torch parts: networks, loss, dataset, train."""

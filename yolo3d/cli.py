@@ -183,6 +183,7 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from model.config import TRAIN_PRECISIONS  # torch-free, like the parser
     parser = argparse.ArgumentParser(prog="yolo3d", description="3D YOLO: LiDAR 3D object detection (synthetic data, training, KITTI evaluation, serving).")
     parser.add_argument("--version", action="version", version=f"yolo3d {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -232,10 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--workers", type=int, default=None, help="DataLoader worker processes")
     p.add_argument("--val-every", type=int, default=None, help="validate every K epochs")
-    p.add_argument("--precision", choices=("auto", "fp32", "mixed"), default=None,
+    p.add_argument("--precision", choices=TRAIN_PRECISIONS, default=None,
                    help="mixed: autocast, float16 with loss scaling on CUDA, bfloat16 on a CPU "
-                        "(about 1.8x faster per step on a CPU with AMX); auto (default): mixed "
-                        "on CUDA, fp32 on a CPU")
+                        "(a run about 1.4x faster on a CPU with AMX); auto (default): mixed on "
+                        "CUDA, fp32 on a CPU")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last.pt, exactly as it was configured "
