@@ -72,6 +72,27 @@ def lr_at(step: int, total: int, config: Config) -> float:
     return t.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
+def resolve_device(name: str | None, local_rank: int = 0) -> torch.device:
+    """--device as given, or cuda:local_rank when CUDA is available, else cpu. A device this
+    machine lacks is a ValueError that says so (the command line prints it as one line)."""
+    if name is None:
+        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"--device {name!r}: not a device (cpu, cuda or cuda:N)") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {name}: CUDA is not available here (torch "
+                             f"{torch.__version__})")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {name}: this machine has {torch.cuda.device_count()} "
+                             "CUDA device(s)")
+    elif device.type != "cpu":
+        raise ValueError(f"--device {name}: only cpu and cuda are supported")
+    return device
+
+
 def forward_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     """The dtype autocast runs the networks in for config.train.precision on this device, or
     None for plain fp32. Loss and optimiser stay fp32 either way."""
@@ -239,8 +260,7 @@ def train(config: Config, opts: RunOptions) -> dict:
     from tqdm import tqdm
 
     rank, world, local_rank = _distributed()
-    cuda = torch.cuda.is_available() and opts.device != "cpu"
-    device = torch.device(opts.device or (f"cuda:{local_rank}" if cuda else "cpu"))
+    device = resolve_device(opts.device, local_rank)
     if world > 1:
         torch.distributed.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
     out = Path(opts.out)
@@ -423,7 +443,7 @@ def predict_to_dir(checkpoint: Path, data: Path, split: str, out: Path,
                    score_threshold: float | None = None, device: str | None = None,
                    progress: bool = True) -> int:
     """Write KITTI result files for a split with a checkpoint; returns the number of frames."""
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dev = resolve_device(device)
     model, config, _ = model_from_checkpoint(checkpoint, dev)
     ids = split_frame_ids(data, split)
     thr = config.eval_score_threshold if score_threshold is None else score_threshold

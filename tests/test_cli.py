@@ -49,3 +49,13 @@ def test_train_flags_reach_the_config(tmp_path):
     assert overrides == {"epochs": 3, "precision": "mixed"}
     r = _yolo3d("train", "--data", "d", "--out", str(tmp_path / "o"), "--precision", "fp16")
     assert r.returncode == 2 and "invalid choice: 'fp16'" in r.stderr
+
+
+def test_a_device_this_machine_lacks_is_one_line(tmp_path):
+    # cuda:99 is missing whether or not the machine has CUDA; foo is no device at all. The device
+    # is checked before anything else, the data included.
+    for device, says in (("cuda:99", "--device cuda:99: "), ("foo", "not a device")):
+        r = _yolo3d("train", "--data", str(tmp_path), "--out", str(tmp_path / "run"),
+                    "--device", device, "--epochs", "1", "--quiet")
+        assert r.returncode == 2 and says in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
