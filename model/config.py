@@ -118,6 +118,16 @@ class Config:
             raise ValueError(f"no anchor for classes {sorted(missing)}")
         if self.max_points_per_voxel < 1 or self.max_voxels < 1:
             raise ValueError("max_points_per_voxel and max_voxels must be >= 1")
+        t = self.train
+        for name, ok in (("epochs", t.epochs >= 1), ("batch_size", t.batch_size >= 1),
+                         ("lr", t.lr > 0), ("weight_decay", t.weight_decay >= 0),
+                         ("warmup_fraction", 0 <= t.warmup_fraction < 1),
+                         ("grad_clip", t.grad_clip > 0), ("workers", t.workers >= 0),
+                         ("val_every", t.val_every >= 1)):
+            if not ok:
+                raise ValueError(f"train.{name} = {getattr(t, name)} is out of range (epochs, "
+                                 "batch_size, val_every >= 1; lr, grad_clip > 0; weight_decay, "
+                                 "workers >= 0; 0 <= warmup_fraction < 1)")
         if self.train.precision not in TRAIN_PRECISIONS:
             raise ValueError(f"train.precision must be one of {', '.join(TRAIN_PRECISIONS)}, "
                              f"got {self.train.precision!r}")

@@ -1,6 +1,7 @@
 """The presets carry SPEC section 2's numbers; the config round-trips through JSON."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -47,3 +48,12 @@ def test_bad_configs_are_refused():
         get_config("paper", classes=("Car", "Tram"))
     with pytest.raises(ValueError, match="unknown config keys"):
         Config.from_dict({"preset": "paper", "colour": "red"})
+
+
+@pytest.mark.parametrize("field, value", [("epochs", 0), ("batch_size", 0), ("lr", 0.0),
+                                          ("weight_decay", -0.1), ("warmup_fraction", 1.0),
+                                          ("grad_clip", 0.0), ("workers", -1), ("val_every", 0)])
+def test_training_numbers_out_of_range_are_refused(field, value):
+    cfg = get_config("fast")
+    with pytest.raises(ValueError, match=f"train.{field} = {value} is out of range"):
+        cfg.replace(train=dataclasses.replace(cfg.train, **{field: value}))
