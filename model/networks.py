@@ -98,12 +98,14 @@ class FeatureLearningNetwork(nn.Module):
         self.fc = MaskedLinearBN(widths[-1], config.fln_out)
 
     def forward(self, voxels: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
-        """voxels (N, T, 7) float32, num_points (N,) int -> features (N, C) float32."""
-        mask = point_mask(num_points, voxels.shape[1])
-        x, pooled = voxels, None
-        for vfe in self.vfes:
-            x, pooled = vfe(x, mask, pooled)
-        return max_over_points(self.fc(x, mask, pooled), mask)
+        """voxels (N, T, 7) float32, num_points (N,) int -> features (N, C) float32, under
+        autocast too (full_precision says why)."""
+        with full_precision(voxels.device.type):
+            mask = point_mask(num_points, voxels.shape[1])
+            x, pooled = voxels, None
+            for vfe in self.vfes:
+                x, pooled = vfe(x, mask, pooled)
+            return max_over_points(self.fc(x, mask, pooled), mask)
 
 
 def scatter_to_bev(features: torch.Tensor, coords: torch.Tensor, batch_size: int,
@@ -169,6 +171,5 @@ class Yolo3D(nn.Module):
     def forward(self, voxels: torch.Tensor, num_points: torch.Tensor, coords: torch.Tensor,
                 batch_size: int) -> torch.Tensor:
         """voxels (N, T, 7), num_points (N,), coords (N, 4) b,z,y,x -> head (B, ., H/s, W/s)."""
-        with full_precision(voxels.device.type):
-            features = self.fln(voxels, num_points)
+        features = self.fln(voxels, num_points)
         return self.net(scatter_to_bev(features, coords, batch_size, self.config))

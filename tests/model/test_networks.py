@@ -124,7 +124,7 @@ def test_parameter_counts_match_model_info(preset):
 def test_mixed_precision_runs_3dnet_in_bfloat16_and_keeps_fln_and_head_in_float32():
     """Under CPU autocast the convolutions of 3DNet's body run in bfloat16, while the FLN (which
     reads absolute coordinates) and the 1x1 head stay float32: the FLN's output is the very one
-    of a float32 pass."""
+    of a float32 pass, whoever calls it."""
     cfg = get_config("fast")
     small = cfg.replace(x_range=(0.0, 64 * cfg.voxel_size[0]), y_range=(0.0, 64 * cfg.voxel_size[1]))
     torch.manual_seed(0)
@@ -150,12 +150,12 @@ def test_mixed_precision_runs_3dnet_in_bfloat16_and_keeps_fln_and_head_in_float3
         seen.clear()
         with torch.autocast("cpu", dtype=torch.bfloat16):
             head = model(vox, num, coords, batch_size=1)
-            features = model.fln(vox, num)  # called alone, it is autocast's like any module
+            features = model.fln(vox, num)  # called alone as well
     for hk in hooks:
         hk.remove()
     assert seen == {"fln": torch.float32, "body_conv": torch.bfloat16, "head": torch.float32}
     assert head.dtype == torch.float32 and torch.isfinite(head).all()
-    assert features.dtype == torch.bfloat16 and torch.equal(ref_features, model.fln(vox, num))
+    assert features.dtype == torch.float32 and torch.equal(features, ref_features)
     # bfloat16 keeps about 3 significant digits: close to the float32 pass, not equal to it.
     assert not torch.equal(head, ref_head)
     torch.testing.assert_close(head, ref_head, atol=0.1, rtol=0.05)
