@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import pytest
 import torch
 
 from model import kitti
+from model import train as train_module
 from model.config import get_config
 from model.dataset import KittiDataset, collate, load_frame
 from model.synthetic import generate_dataset
@@ -85,6 +87,30 @@ def test_resume_continues_exactly(tiny_data, tmp_path):
     logged = [[r["epoch"], r["step"], r["total"]] for r in csv.DictReader(open(tmp_path / "b" / "steps.csv"))]
     assert logged == [[r["epoch"], r["step"], r["total"]]
                       for r in csv.DictReader(open(tmp_path / "a" / "steps.csv"))]
+
+
+def test_the_cuda_recipe_float16_with_loss_scaling_resumes_exactly(tiny_data, tmp_path,
+                                                                   monkeypatch):
+    """What `mixed` does on CUDA (float16 autocast and an enabled gradient scaler), run on the
+    CPU, which autocasts float16 too: no GPU has been lent to test it on. The scaler's state is
+    saved and resumed with the run, so 1 epoch + resume + 1 epoch equals 2 epochs bit for bit."""
+    monkeypatch.setattr(train_module, "forward_dtype", lambda precision, device: torch.float16)
+    # The CPU emulates float16 convolutions slowly: a 12.8 m patch (64 x 64 cells) is enough.
+    small = small_config(epochs=2, augment=True)
+    cfg = get_config("fast", x_range=(0.0, 12.8), y_range=(-6.4, 6.4), max_voxels=4000,
+                     train=small.train)
+    opts = dict(progress=False, steps_per_epoch=2, max_val_frames=1)
+    straight = train(cfg, RunOptions(data=tiny_data, out=tmp_path / "a", **opts))
+    train(cfg, RunOptions(data=tiny_data, out=tmp_path / "b", stop_after=1, **opts))
+    resumed = train(cfg, RunOptions(data=tiny_data, out=tmp_path / "b", resume=True, **opts))
+    a, b = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
+    assert straight["precision"] == resumed["precision"] == "float16"
+    assert np.isfinite(straight["total"]) and straight["total"] == resumed["total"]
+    # The scaler ran: a power-of-two scale, saved beside the optimiser.
+    scale = a["scaler"]["scale"]
+    assert scale > 1 and math.log2(scale) == int(math.log2(scale)) and a["scaler"] == b["scaler"]
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
 
 
 def test_precision_choice_and_a_resume_that_changes_it(tiny_data, tmp_path, capsys):
