@@ -36,14 +36,14 @@ def export_temporary(checkpoint: str | None, preset: str, folder: Path) -> Path:
     from export.bundle import export_bundle
     from model.config import get_config
     from model.networks import Yolo3D
-    from model.train import save_checkpoint
+    from model.train import grad_scaler, save_checkpoint
 
     if checkpoint is None:
         config = get_config(preset)
         model = Yolo3D(config)
         checkpoint = folder / "untrained.pt"
         save_checkpoint(checkpoint, model, torch.optim.AdamW(model.parameters()),
-                        torch.amp.GradScaler("cuda", enabled=False), config, 0, 0, -1.0, [], "")
+                        grad_scaler(torch.device("cpu"), None), config, 0, 0, -1.0, [], "")
     export_bundle(Path(checkpoint), folder / "bundle", precisions=("fp32",))
     return folder / "bundle"
 

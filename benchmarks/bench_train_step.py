@@ -30,7 +30,8 @@ from model.config import get_config  # noqa: E402
 from model.dataset import KittiDataset, collate  # noqa: E402
 from model.networks import Yolo3D  # noqa: E402
 from model.results import split_frame_ids  # noqa: E402
-from model.train import cpu_has_native_bf16, forward_dtype, train_step  # noqa: E402
+from model.train import (cpu_has_native_bf16, dtype_name, forward_dtype, grad_scaler,  # noqa: E402
+                         resolve_device, train_step)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    device = resolve_device(args.device)
     config = get_config(args.preset)
     ids = split_frame_ids(args.data, "train")[: args.batches * args.batch_size]
     if len(ids) < args.batch_size:
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
             "model": model, "amp_dtype": amp_dtype, "times": [], "losses": [],
             "optimizer": torch.optim.AdamW(model.parameters(), lr=config.train.lr,
                                            weight_decay=config.train.weight_decay),
-            "scaler": torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16),
+            "scaler": grad_scaler(device, amp_dtype),
         }
 
     print(f"# bench_train_step: preset {args.preset}, batch {args.batch_size}, "
@@ -90,13 +91,12 @@ def main(argv: list[str] | None = None) -> int:
                 run["losses"].append(values["total"])
     print(f"# load average at end: {load_average()}")
     print()
-    print("| precision | autocast dtype | median s / step | vs fp32 | loss, first -> last step |")
+    print("| precision | runs in | median s / step | vs fp32 | loss, first -> last step |")
     print("| --- | --- | ---: | ---: | --- |")
     ref = float(np.median(runs["fp32"]["times"]))
     for precision, run in runs.items():
         med = float(np.median(run["times"]))
-        dtype = str(run["amp_dtype"]).removeprefix("torch.") if run["amp_dtype"] else "none"
-        print(f"| {precision} | {dtype} | {med:.3f} | {med / ref:.2f}x | "
+        print(f"| {precision} | {dtype_name(run['amp_dtype'])} | {med:.3f} | {med / ref:.2f}x | "
               f"{run['losses'][0]:.2f} -> {run['losses'][-1]:.2f} |")
     return 0
 

@@ -101,6 +101,18 @@ def forward_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     return torch.float16 if device.type == "cuda" else torch.bfloat16
 
 
+def grad_scaler(device: torch.device, amp_dtype: torch.dtype | None) -> torch.amp.GradScaler:
+    """The gradient scaler for this precision: on only for float16, whose small gradients
+    would flush to zero unscaled; bfloat16 has float32's exponent range and needs none."""
+    return torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
+
+
+def dtype_name(amp_dtype: torch.dtype | None) -> str:
+    """What metrics.csv and the benchmark call the precision a step ran in: float32,
+    bfloat16 or float16."""
+    return str(amp_dtype or torch.float32).removeprefix("torch.")
+
+
 def train_step(net: nn.Module, optimizer, scaler, batch: dict, anchors: np.ndarray,
                config: Config, device: torch.device, amp_dtype: torch.dtype | None
                ) -> dict[str, float]:
@@ -298,9 +310,7 @@ def train(config: Config, opts: RunOptions) -> dict:
             and cpu_has_native_bf16()):
         print("yolo3d train: fp32 on this CPU, which runs bfloat16 natively: --precision mixed "
               "trains about 1.4x faster (docs/training.md, Mixed precision)", file=sys.stderr)
-    # Loss scaling keeps small float16 gradients from flushing to zero; bfloat16 has float32's
-    # exponent range and needs none.
-    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
+    scaler = grad_scaler(device, amp_dtype)
     if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
@@ -358,7 +368,7 @@ def train(config: Config, opts: RunOptions) -> dict:
 
         row = {"epoch": epoch + 1, "step": step, "lr": lr_at(step, total_steps, config),
                "seconds": round(time.time() - t0, 1),
-               "precision": str(amp_dtype).removeprefix("torch.") if amp_dtype else "float32",
+               "precision": dtype_name(amp_dtype),
                **{k: sums[k] / max(1, n_steps) for k in LOSS_TERMS}}
         if device.type == "cuda":  # what the next run's batch size can be chosen from
             row["gpu_max_mem_gb"] = round(torch.cuda.max_memory_allocated(device) / 1e9, 2)
