@@ -60,7 +60,18 @@ def _borders() -> list[float]:
     return sorted(set(out))
 
 
-SPECIAL = [NAN, INF, -INF, 1e30, -1e30, F32_MAX, -F32_MAX, 0.0, -0.0, 1e-45, -1e-45, 1.0, -1.0]
+
+
+def as_float32(values) -> list[float]:
+    """The float32 nearest each value, as a Python float: an array strategy of dtype float32 may
+    only be given values that float32 holds exactly (1e30 is not; hypothesis refuses it, and
+    takes an inexact subnormal such as 1e-45 for a sign of a flush-to-zero NumPy)."""
+    return [float(np.float32(v)) for v in values]
+
+
+# 1e-45 becomes float32's smallest subnormal (1.4e-45): meant, and exact.
+SPECIAL = as_float32([NAN, INF, -INF, 1e30, -1e30, F32_MAX, -F32_MAX, 0.0, -0.0, 1e-45, -1e-45,
+                      1.0, -1.0])
 # A coordinate: mostly where the presets' ranges start (x in [0, 70.4), y in [-40, 40), z in
 # [-3, 1)), so that clouds land partly in range and in a few voxels; or on a border; or special;
 # or any float32 at all.
@@ -102,8 +113,8 @@ def clouds(draw, max_n: int = 200) -> np.ndarray:
         pts[:, 3] = draw(arrays(np.float32, n, elements=st.floats(-1.0, 2.0, width=32)))
     elif mode == "out_of_range" and n:
         # Finite everywhere, but x below 0 or at/after 70.4: out of both presets' range.
-        far = draw(arrays(np.float32, n, elements=st.sampled_from([-1e30, -1.0, -1e-3, 70.4, 1e4,
-                                                                  F32_MAX, -F32_MAX])))
+        far = draw(arrays(np.float32, n, elements=st.sampled_from(as_float32(
+            [-1e30, -1.0, -1e-3, 70.4, 1e4, F32_MAX, -F32_MAX]))))
         pts[:, 0] = far
         pts[~np.isfinite(pts)] = 0.0
     return pts
