@@ -34,7 +34,7 @@ from model.dataset import with_batch_index
 from model.networks import Yolo3D, scatter_to_bev
 from model.voxelize import voxelize
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "kitti_samples"
+SAMPLES = Path(__file__).resolve().parents[1] / "samples" / "kitti"
 
 
 def _median_ms(fn, runs: int) -> float:

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from model import kitti  # noqa: E402
 from server.pipeline import STAGES, Pipeline  # noqa: E402
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "kitti_samples"
+SAMPLES = Path(__file__).resolve().parents[1] / "samples" / "kitti"
 
 
 def export_temporary(checkpoint: str | None, preset: str, folder: Path) -> Path:

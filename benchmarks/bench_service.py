@@ -40,7 +40,7 @@ from model import kitti  # noqa: E402
 from server.pipeline import STAGES, Pipeline  # noqa: E402
 from tests.serving import serve_process  # noqa: E402
 
-SAMPLES = REPO.parent / "shared" / "kitti_samples"
+SAMPLES = REPO / "samples" / "kitti"
 SERVER_STAGES = ("parse", *STAGES)  # parse, voxelize, vfe, 3dnet, decode_nms
 CLIENTS = (1, 2, 4)
 WARMUP = 3

@@ -173,7 +173,7 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv,
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "kitti_samples",
+    ap.add_argument("--kitti-root", type=Path, default=REPO / "samples" / "kitti",
                     help="KITTI layout with training/velodyne/*.bin (default: %(default)s)")
     ap.add_argument("--rounds", type=int, default=100, help="rounds over all frames (default 100)")
     ap.add_argument("--presets", nargs="+", default=["paper", "fast"])

@@ -52,7 +52,7 @@ from model import kitti  # noqa: E402
 from server.pipeline import Pipeline  # noqa: E402
 from tests.serving import serve_process  # noqa: E402
 
-SAMPLES = REPO.parent / "shared" / "kitti_samples"
+SAMPLES = REPO / "samples" / "kitti"
 FRAMES = ("000000", "000001", "000002")
 OCTET = "application/octet-stream"
 SCORE_ATOL, BOX_ATOL = 1e-5, 1e-4

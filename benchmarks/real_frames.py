@@ -24,7 +24,7 @@ from model.nms import Detections  # noqa: E402
 from model.results import detections_to_labels, write_results  # noqa: E402
 from server.pipeline import Pipeline  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2] / "shared" / "kitti_samples"
+ROOT = Path(__file__).resolve().parents[1] / "samples" / "kitti"
 FRAMES = ("000000", "000001", "000002")
 LOOSE_IOU = {"Car": 0.5, "Pedestrian": 0.25, "Cyclist": 0.25}  # KITTI's easier BEV thresholds
 LOW_SCORE = 0.05  # what the evaluation traces its precision-recall curve down to

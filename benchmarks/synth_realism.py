@@ -1,5 +1,5 @@
 """How KITTI-like is the synthetic world? Compares synthetic frames with the three real KITTI
-frames in shared/kitti_samples: points per frame, range, height and reflectance histograms,
+frames in samples/kitti: points per frame, range, height and reflectance histograms,
 points per beam ring, points on cars by range, and a bird's-eye view of each.
 
     .venv/bin/python benchmarks/synth_realism.py [--frames 8] [--seed 0] [--out docs/img/synth_vs_real.png]
@@ -18,9 +18,7 @@ from model.lidar_sim import infer_rings
 from model.synthetic import generate_frame
 
 REPO = Path(__file__).resolve().parents[1]
-REAL = Path("/work/shared/kitti_samples")
-if not REAL.exists():
-    REAL = REPO / "shared" / "kitti_samples"
+REAL = REPO / "samples" / "kitti"
 RANGE_BINS = np.arange(0, 82, 2.0)
 Z_BINS = np.arange(-3.0, 3.01, 0.1)
 REFL_BINS = np.linspace(0, 1, 51)

@@ -1,23 +1,40 @@
-"""Shared fixtures: the three real KITTI frames that ship in ../shared/kitti_samples."""
+"""Shared fixtures: the three real KITTI frames that ship in samples/kitti, and the optional
+larger real set (92 frames, ../shared/kitti_real) that is too large to ship."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-KITTI_SAMPLES = REPO.parent / "shared" / "kitti_samples"
+KITTI_SAMPLES = REPO / "samples" / "kitti"
 SAMPLE_IDS = ("000000", "000001", "000002")
+# Not in the repository (about 170 MB); YOLO3D_KITTI_REAL points elsewhere.
+KITTI_REAL = Path(os.environ.get("YOLO3D_KITTI_REAL", REPO.parent / "shared" / "kitti_real"))
 
 
 @pytest.fixture(scope="session")
 def kitti_root() -> Path:
     if not (KITTI_SAMPLES / "training" / "velodyne").is_dir():
-        raise RuntimeError(
-            f"the real KITTI sample frames are expected in {KITTI_SAMPLES} (the project's shared/ "
-            "folder beside the checkout); the tests use them as real data"
-        )
+        raise RuntimeError(f"the real KITTI sample frames that ship with the repository are "
+                           f"missing from {KITTI_SAMPLES}")
     return KITTI_SAMPLES
+
+
+@pytest.fixture(scope="session")
+def kitti_real_root() -> Path:
+    """The 92-frame real set, where this machine has it; a test that needs it is skipped, with
+    the reason and the place it looked, where it does not."""
+    if not (KITTI_REAL / "training" / "velodyne").is_dir():
+        why = (f"needs the real KITTI set (92 frames, not shipped: about 170 MB), looked in "
+               f"{KITTI_REAL}; set YOLO3D_KITTI_REAL to its folder")
+        # The project's CI has the set beside the clone: there a missing set is a failure, so
+        # that these tests can never pass by skipping.
+        if os.environ.get("YOLO3D_REQUIRE_KITTI_REAL") == "1":
+            pytest.fail(why)
+        pytest.skip(why)
+    return KITTI_REAL
 
 
 @pytest.fixture(scope="session")

@@ -122,3 +122,39 @@ def test_image_sets_and_png_size(tmp_path, kitti_root):
     assert kitti.frame_ids(kitti_root) == list(SAMPLE_IDS)
     with pytest.raises(kitti.KittiFormatError, match="not a PNG"):
         kitti.png_size(kitti.FramePaths(kitti_root, "000000").label)
+
+
+def test_the_real_set_reads_and_its_labelled_boxes_hold_their_points(kitti_real_root):
+    """All 92 real frames (velodyne, labels, calib) read, and every labelled object within 40 m,
+    brought into the LiDAR frame through its own frame's calibration, holds LiDAR points: a
+    wrong transform or box convention puts boxes beside the objects. (The few empty boxes of
+    the set are all beyond 45 m and partly occluded.)"""
+    from model import geometry
+
+    ids = kitti.read_image_set(kitti_real_root / "ImageSets" / "trainval.txt")
+    assert len(ids) == 92 and kitti.frame_ids(kitti_real_root) == sorted(ids)
+    types, near_counts, fit, turned = [], [], 0, 0
+    for fid in ids:
+        paths = kitti.FramePaths(kitti_real_root, fid)
+        pts = kitti.read_velodyne(paths.velodyne)
+        assert pts.dtype == np.float32 and len(pts) > 50_000 and np.isfinite(pts).all()
+        labels = kitti.read_labels(paths.label)
+        labels = labels[labels.type != "DontCare"]
+        calib = kitti.read_calib(paths.calib)
+        boxes = geometry.camera_to_lidar_boxes(labels.location, labels.dimensions,
+                                               labels.rotation_y, calib)
+        inside = geometry.points_in_boxes(pts, boxes).sum(axis=0)
+        near = np.hypot(boxes[:, 0], boxes[:, 1]) < 40.0
+        near_counts += inside[near].tolist()
+        types += labels.type.tolist()
+        # Unoccluded cars within 25 m: the box as labelled holds more of the car than the same
+        # box turned a quarter about its centre (a car is longer than it is wide).
+        cars = (labels.type == "Car") & (labels.occluded == 0) & (np.hypot(*boxes[:, :2].T) < 25)
+        if cars.any():
+            quarter = boxes[cars].copy()
+            quarter[:, 6] += np.pi / 2
+            fit += int(inside[cars].sum())
+            turned += int(geometry.points_in_boxes(pts, quarter).sum())
+    assert types.count("Car") == 435
+    assert len(near_counts) > 400 and min(near_counts) >= 1
+    assert fit > 2 * turned  # 146 479 against 45 782 points

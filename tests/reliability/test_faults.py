@@ -45,7 +45,7 @@ import pytest
 from model import kitti
 from server.bundle import DEFAULT_BUNDLE, sha256
 from server.pipeline import Pipeline
-from tests.conftest import REPO, SAMPLE_IDS
+from tests.conftest import KITTI_SAMPLES, REPO, SAMPLE_IDS
 from tests.serving import free_port, read_answer, serve_process
 
 KEY = "fault-key"
@@ -462,7 +462,7 @@ def test_the_api_key_guards_every_route_but_health_and_docs(guarded):
 def test_a_request_cannot_name_a_file_to_load(guarded, frames):
     url, _ = guarded
     f = frames[0]
-    other = str(kitti.FramePaths(REPO.parent / "shared" / "kitti_samples", "000001").velodyne)
+    other = str(kitti.FramePaths(KITTI_SAMPLES, "000001").velodyne)
     with httpx.Client(base_url=url, timeout=TIMEOUT, headers=AUTH) as c:
         for name in ("model", "path", "bundle", "file", "checkpoint", "config", "url", "points"):
             for value in (str(DEFAULT_BUNDLE), other, "/etc/passwd"):
