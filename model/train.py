@@ -41,6 +41,10 @@ from model.voxelize import voxelize
 
 CHECKPOINT_FORMAT = "yolo3d-checkpoint-1"
 LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "total")
+# loss.png is redrawn after an epoch only if this long has passed since the last drawing (and
+# always after the last epoch of a run): drawing takes about half a second, as long as a whole
+# epoch of a small run.
+PLOT_EVERY_S = 30.0
 VAL_KEYS = tuple(f"{m}_{r}_{d}" for m in ("bev", "3d") for r in ("R11", "R40")
                  for d in ("easy", "moderate", "hard"))
 
@@ -328,6 +332,7 @@ def train(config: Config, opts: RunOptions) -> dict:
         (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
 
     summary: dict = {}
+    plotted_at = -math.inf
     last_epoch = config.train.epochs
     if opts.stop_after is not None:
         last_epoch = min(last_epoch, start_epoch + opts.stop_after)
@@ -392,7 +397,9 @@ def train(config: Config, opts: RunOptions) -> dict:
                 best = score
                 save_checkpoint(out / "best.pt", model, optimizer, scaler, config, epoch + 1, step,
                                 best, history, str(opts.data))
-            _plot_losses(out / "steps.csv", out / "loss.png")
+            if epoch + 1 == last_epoch or time.monotonic() - plotted_at >= PLOT_EVERY_S:
+                _plot_losses(out / "steps.csv", out / "loss.png")
+                plotted_at = time.monotonic()
             if opts.progress:
                 print(format_epoch(row), flush=True)
         summary = row
