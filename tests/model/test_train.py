@@ -45,23 +45,52 @@ def small_config(epochs: int, lr: float = 5e-3, augment: bool = False):
     return cfg.replace(train=t)
 
 
-@pytest.mark.parametrize("precision", ["fp32", "mixed"])
-def test_it_learns_to_detect_the_cars_it_saw(tiny_data, tmp_path, precision):
-    cfg = small_config(epochs=100)
-    cfg = cfg.replace(train=dataclasses.replace(cfg.train, precision=precision))
-    row = train(cfg, RunOptions(data=tiny_data, out=tmp_path, progress=False))
-    # mixed on a CPU is bfloat16 autocast (3DNet's body; the FLN and the head stay float32).
-    assert row["precision"] == {"fp32": "float32", "mixed": "bfloat16"}[precision]
+@pytest.fixture
+def deterministic_two_threads():
+    """torch's deterministic algorithms on 2 threads, whatever the machine has: the overfit run
+    is then the same, bit for bit, every time in one environment (and the bound below is taken
+    from its spread across environments)."""
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(2)
+    torch.use_deterministic_algorithms(True)
+    yield
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(deterministic)
+
+
+def test_it_learns_to_detect_the_cars_it_saw(tiny_data, tmp_path, deterministic_two_threads):
+    row = train(small_config(epochs=100), RunOptions(data=tiny_data, out=tmp_path, progress=False))
+    assert row["precision"] == "float32"
     # R40 with n counting ground truths tops out at (n - 1) / 40 (the devkit keeps one precision
-    # sample per true positive): these frames hold 22 moderate cars, so 52.5 is perfect. An
-    # untrained or broken model scores 0; a target or loss bug cannot get near 35.
-    assert row["bev_R40_moderate"] >= 35.0, row
-    # 3.1 on these frames in fp32, 1.8 in mixed (almost all of it the objectness of the few cars
-    # with a handful of points); the first epoch is above 50. AP_BEV: 38.3 and 39.4.
+    # sample per true positive): these frames hold 22 moderate cars, so 52.5 is perfect.
+    # Training is chaotic: the order of float sums (threads, the CPU's kernels) moves the end
+    # point. AP_BEV / final loss measured (docs/testing.md, "The overfit test"): the lock on a
+    # 2-core AVX2 EPYC, 2 threads 32.8 / 2.41 (this test's setting); 1 thread 37.5 / 2.29;
+    # oneDNN capped at SSE4.1 39.9 / 2.61; ATen's scalar kernels 37.5 / 2.07; MKL's compatible
+    # path 37.5 / 2.24; 1 thread, SSE4.1 and scalar kernels 37.5 / 1.69; numpy 2.2.6 in place of
+    # the lock's 2.4.6 32.8 / 2.41 (the same bits); an AMX Xeon before the lock 38.3 / 3.14.
+    # Untrained: 0. Trained on a broken target (x and y swapped in the box targets): 3.9, with a
+    # loss of 2.50, so the loss alone cannot tell. 20 is 12.8 points (5 cars) below the lowest.
+    assert row["bev_R40_moderate"] >= 20.0, row
     assert row["total"] < 4.0
     history = list(csv.DictReader(open(tmp_path / "metrics.csv")))
-    assert len(history) == 100 and float(history[0]["total"]) > 5 * float(history[-1]["total"])
+    # The first epoch's loss is above 99 everywhere measured: 40x the last.
+    assert len(history) == 100 and float(history[0]["total"]) > 20 * float(history[-1]["total"])
     assert (tmp_path / "loss.png").stat().st_size > 5000 and (tmp_path / "best.pt").exists()
+
+
+def test_mixed_precision_trains(tiny_data, tmp_path, deterministic_two_threads):
+    """bfloat16 autocast on a CPU learns: 10 epochs of the overfit run. The full 100 (AP_BEV
+    37.5 here, 39.4 on AMX; docs/training.md) take 460 s on a CPU that emulates bfloat16, too
+    long for the suite; which layers stay float32 is tested in test_networks."""
+    cfg = small_config(epochs=10)
+    cfg = cfg.replace(train=dataclasses.replace(cfg.train, precision="mixed"))
+    row = train(cfg, RunOptions(data=tiny_data, out=tmp_path, progress=False))
+    assert row["precision"] == "bfloat16"
+    history = [float(r["total"]) for r in csv.DictReader(open(tmp_path / "metrics.csv"))]
+    # 99.2 -> 12.8 here (fp32 on the same 10 epochs: 99.6 -> 11.4).
+    assert len(history) == 10 and all(map(math.isfinite, history))
+    assert history[-1] < 25.0 and history[0] > 4 * history[-1]
 
 
 def test_resume_continues_exactly(tiny_data, tmp_path):
