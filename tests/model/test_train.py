@@ -118,6 +118,20 @@ def test_resume_continues_exactly(tiny_data, tmp_path):
                       for r in csv.DictReader(open(tmp_path / "a" / "steps.csv"))]
 
 
+def test_the_loss_curve_is_drawn_at_most_every_plot_interval_and_after_the_last_epoch(
+        tiny_data, tmp_path, monkeypatch):
+    drawn = []
+    plot = train_module._plot_losses
+    monkeypatch.setattr(train_module, "_plot_losses",
+                        lambda steps, out: (drawn.append(sum(1 for _ in open(steps)) - 1),
+                                            plot(steps, out)))
+    monkeypatch.setattr(train_module, "PLOT_EVERY_S", 3600.0)
+    train(small_config(epochs=3), RunOptions(data=tiny_data, out=tmp_path, progress=False,
+                                             steps_per_epoch=1, max_val_frames=1))
+    # After the first epoch (nothing drawn yet) and after the last; not between.
+    assert drawn == [1, 3] and (tmp_path / "loss.png").stat().st_size > 5000
+
+
 def test_the_cuda_recipe_float16_with_loss_scaling_resumes_exactly(tiny_data, tmp_path,
                                                                    monkeypatch):
     """What `mixed` does on CUDA (float16 autocast and an enabled gradient scaler), run on the
