@@ -396,7 +396,8 @@ def test_dockerignore_keeps_the_context_small_and_the_copies_whole():
                  "runs/fast/last.pt", "out/x.png", "checkpoints/fast_synth_1h.pt",
                  "server/__pycache__/app.cpython-311.pyc", ".pytest_cache/v/cache/lastfailed",
                  ".ruff_cache/x", "yolo3d.egg-info/PKG-INFO", "tests/conftest.py",
-                 "benchmarks/bench_pipeline.py", "model/build/lib/x.py"):
+                 "benchmarks/bench_pipeline.py", "model/build/lib/x.py",
+                 "samples/kitti/training/velodyne/000001.bin", "requirements-lock.txt"):
         assert ignored(junk, rules), f"{junk} would be sent to the builder"
 
 
