@@ -1,7 +1,7 @@
 """The answers of a yolo3d server, as the client reads them (pydantic).
 
 The client owns these models rather than importing the server's, so it installs and runs with
-nothing of the server (SPEC section 9). tests/client/test_models.py checks them against the
+nothing of the server (docs/design.md §9). tests/client/test_models.py checks them against the
 OpenAPI schema a real server publishes, so the two cannot drift apart silently.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Training-time augmentation (SPEC section 4, VoxelNet's), NumPy only.
+"""Training-time augmentation (docs/design.md §4, VoxelNet's), NumPy only.
 
 Each transform takes points (N, >=4) and LiDAR boxes (M, 7) and returns new arrays, moving
 points and boxes together so that every box keeps exactly the points it had:

@@ -1,4 +1,4 @@
-"""Anchors and box coding (SPEC section 3), NumPy only: training and serving share it.
+"""Anchors and box coding (docs/design.md §3), NumPy only: training and serving share it.
 
 One anchor set sits at the centre of every output cell: for each class (config order) the two
 yaws (config.anchor_yaws), so B = K * len(anchor_yaws) anchors per cell. The head's channels

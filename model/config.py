@@ -1,6 +1,6 @@
 """The one configuration object of the detector, and its named presets.
 
-Every number of the model lives here (SPEC sections 2-5); nothing else in the project hard-codes
+Every number of the model lives here (docs/design.md §2-5); nothing else in the project hard-codes
 a range, a voxel size, a width or an anchor. `Config` is a frozen dataclass, so a config can be
 shared, hashed and written into a bundle manifest (`to_dict` / `from_dict`) without surprises.
 """
@@ -34,7 +34,7 @@ class Anchor:
 
 DEFAULT_ANCHORS: tuple[Anchor, ...] = (
     Anchor("Car", 4.0, 1.6, 1.6, -1.0),
-    Anchor("Pedestrian", 0.7, 0.5, 1.7, -0.6),  # the thesis' w=1.5 is a typo (SPEC section 3)
+    Anchor("Pedestrian", 0.7, 0.5, 1.7, -0.6),  # the thesis' w=1.5 is a typo (docs/design.md §3)
     Anchor("Cyclist", 2.0, 0.7, 1.6, -0.6),
 )
 
@@ -44,7 +44,7 @@ TRAIN_PRECISIONS = ("auto", "fp32", "mixed")
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """How the detector is trained (SPEC section 4): optimiser, schedule, augmentation."""
+    """How the detector is trained (docs/design.md §4): optimiser, schedule, augmentation."""
 
     epochs: int = 20
     batch_size: int = 4
@@ -87,11 +87,11 @@ class Config:
     classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
     anchors: tuple[Anchor, ...] = DEFAULT_ANCHORS
     anchor_yaws: tuple[float, ...] = (0.0, math.pi / 2)
-    # Loss (SPEC section 4).
+    # Loss (docs/design.md §4).
     lambda_coord: float = 5.0
     lambda_noobj: float = 0.5
     ignore_iou: float = 0.6
-    # Inference (SPEC section 5).
+    # Inference (docs/design.md §5).
     score_threshold: float = 0.5
     eval_score_threshold: float = 0.05
     nms_iou: float = 0.5
@@ -215,7 +215,7 @@ PRESETS: dict[str, Config] = {
         voxel_size=(0.2, 0.2, 0.4),
         max_points_per_voxel=16,
         max_voxels=20000,
-        # SPEC's fast row halves the widths; a quarter is what runs in real time on a 2-core
+        # The specification's fast row halves the widths; a quarter runs in real time on a 2-core
         # CPU (benchmarks/bench_fast_preset.py, docs/fast_preset.md): 5.3 GMACs, about 73 ms on
         # onnxruntime's CPU EP in fp32 and 27 ms on the OpenVINO EP in bf16, against 133 / 34 ms
         # for the halved widths.

@@ -5,7 +5,7 @@ Conventions, used everywhere in the project:
   heading, w across it, h up, yaw counter-clockwise about z from +x.
 - Camera box (a KITTI label): location `(N, 3)` of the bottom centre in the rectified camera
   frame (x right, y down, z forward), dimensions `(N, 3)` as h, w, l, rotation_y about y.
-- yaw = -rotation_y - pi/2 (SPEC section 6).
+- yaw = -rotation_y - pi/2 (docs/design.md §6).
 - Corners `(N, 8, 3)`: 0..3 the bottom face, 4..7 the top face above them; within a face:
   front-left, rear-left, rear-right, front-right of the object (front = its heading), which is
   counter-clockwise seen from above in the LiDAR frame.

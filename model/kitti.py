@@ -1,6 +1,6 @@
 """KITTI object-benchmark files: velodyne scans, labels, calibration, image sets (NumPy only).
 
-Layout (SPEC section 6): `ROOT/training/{velodyne,label_2,calib,image_2}/NNNNNN.*` and
+Layout (docs/design.md §6): `ROOT/training/{velodyne,label_2,calib,image_2}/NNNNNN.*` and
 `ROOT/ImageSets/{train,val}.txt`. Labels live in the rectified camera frame: dimensions
 h w l, the bottom centre of the box x y z, rotation_y about the camera's y axis.
 """

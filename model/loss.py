@@ -1,4 +1,4 @@
-"""The 3D YOLO loss (SPEC section 4: thesis section 4.2 plus the yaw term), in PyTorch.
+"""The 3D YOLO loss (docs/design.md §4: thesis section 4.2 plus the yaw term), in PyTorch.
 
 Per responsible predictor (obj) and per other predictor (noobj, minus the ignored ones):
 

@@ -1,4 +1,4 @@
-"""The two networks of 3D YOLO (SPEC section 2), in PyTorch: the Feature Learning Network (a VFE
+"""The two networks of 3D YOLO (docs/design.md §2), in PyTorch: the Feature Learning Network (a VFE
 stack) and 3DNet (a YOLOv2-style CNN over the bird's-eye view), plus the scatter between them.
 
     voxels (N, T, 7), num_points (N,)  --FLN-->  features (N, C)

@@ -1,4 +1,4 @@
-"""From decoded anchors to detections (SPEC section 5), NumPy only: the server and training-time
+"""From decoded anchors to detections (docs/design.md §5), NumPy only: the server and training-time
 validation run these same functions.
 
 score = c * p_class with the class of the highest probability, a score threshold, then a

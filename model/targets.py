@@ -1,4 +1,4 @@
-"""Training targets (SPEC section 4), NumPy only so that DataLoader workers can build them.
+"""Training targets (docs/design.md §4), NumPy only so that DataLoader workers can build them.
 
 Each ground-truth box has exactly one responsible predictor: in the output cell holding its
 centre, the anchor of its class whose shape overlaps it most in the bird's-eye view, both

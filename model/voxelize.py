@@ -2,7 +2,7 @@
 
 `voxelize(points, config)` crops a LiDAR cloud to the config's range, groups the points by voxel,
 keeps at most T = `config.max_points_per_voxel` of them per voxel, caps the number of voxels at
-`config.max_voxels` and computes the 7 point features of SPEC section 2. There is no Python loop
+`config.max_voxels` and computes the 7 point features of docs/design.md §2. There is no Python loop
 over points or voxels: everything is whole-array NumPy on one thread.
 
 Policies (docs/voxelizer.md gives the reasons):

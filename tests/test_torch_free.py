@@ -70,7 +70,7 @@ def test_cli_help_without_torch():
 
 
 def test_client_imports_nothing_of_the_other_packages():
-    """SPEC section 9: the client owns its response models and imports no project package."""
+    """docs/design.md §9: the client owns its response models and imports no project package."""
     r = _run(
         """
         import importlib, pkgutil, sys

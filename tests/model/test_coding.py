@@ -1,4 +1,4 @@
-"""Anchors and box coding (SPEC section 3)."""
+"""Anchors and box coding (docs/design.md §3)."""
 from __future__ import annotations
 
 import numpy as np
@@ -18,7 +18,7 @@ def test_anchor_grid(preset, grid):
     assert a[0, 0, 0, 0] == pytest.approx(cell / 2) and a[0, 0, 0, 1] == pytest.approx(-40 + cell / 2)
     assert a[0, 1, 0, 0] == pytest.approx(1.5 * cell) and a[1, 0, 0, 1] == pytest.approx(-40 + 1.5 * cell)
     assert a[-1, -1, 0, 0] == pytest.approx(70.4 - cell / 2)
-    # Per cell: Car 0 / 90 deg, Pedestrian 0 / 90, Cyclist 0 / 90, with SPEC's shapes.
+    # Per cell: Car 0 / 90 deg, Pedestrian 0 / 90, Cyclist 0 / 90; shapes of docs/design.md §3.
     assert np.allclose(a[3, 5, :, 3:], [[4.0, 1.6, 1.6, 0], [4.0, 1.6, 1.6, np.pi / 2],
                                         [0.7, 0.5, 1.7, 0], [0.7, 0.5, 1.7, np.pi / 2],
                                         [2.0, 0.7, 1.6, 0], [2.0, 0.7, 1.6, np.pi / 2]])

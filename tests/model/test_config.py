@@ -1,4 +1,4 @@
-"""The presets carry SPEC section 2's numbers; the config round-trips through JSON."""
+"""The presets carry docs/design.md §2's numbers; the config round-trips through JSON."""
 from __future__ import annotations
 
 import dataclasses
@@ -21,7 +21,7 @@ def test_paper_preset_is_the_thesis():
 
 
 def test_fast_preset():
-    # SPEC's fast row (voxels, T, grid), with the widths tuned to a quarter (docs/fast_preset.md).
+    # The fast row of docs/design.md §2 (voxels, T, grid), widths a quarter (docs/fast_preset.md).
     c = get_config("fast")
     assert c.grid_size == (352, 400, 10) and c.max_points_per_voxel == 16
     assert c.bev_channels == 160 and c.output_grid == (50, 44)

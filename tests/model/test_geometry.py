@@ -24,7 +24,7 @@ def test_camera_lidar_round_trip(kitti_root, fid):
     assert np.allclose(loc, lab.location, atol=1e-9)
     assert np.allclose(dims, lab.dimensions, atol=1e-12)
     assert np.allclose(g.wrap_angle(ry - lab.rotation_y), 0, atol=1e-12)
-    # l, w, h are the label's l, w, h; yaw = -rotation_y - pi/2 (SPEC section 6).
+    # l, w, h are the label's l, w, h; yaw = -rotation_y - pi/2 (docs/design.md §6).
     assert np.allclose(boxes[:, 3:6], lab.dimensions[:, [2, 1, 0]])
     assert np.allclose(g.wrap_angle(boxes[:, 6] + lab.rotation_y + np.pi / 2), 0, atol=1e-12)
 

@@ -1,4 +1,4 @@
-"""The loss terms (SPEC section 4) and the head layout shared with decoding."""
+"""The loss terms (docs/design.md §4) and the head layout shared with decoding."""
 from __future__ import annotations
 
 import numpy as np

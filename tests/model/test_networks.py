@@ -1,4 +1,4 @@
-"""FLN and 3DNet (SPEC section 2): masking, order invariance, scatter, shapes, layer counts."""
+"""FLN and 3DNet (docs/design.md §2): masking, order invariance, scatter, shapes, layer counts."""
 from __future__ import annotations
 
 import pytest
@@ -40,8 +40,8 @@ def test_fln_invariant_to_point_order_and_padding(train):
 
 
 def _reference_fln(fln, vox, num):
-    """SPEC's FLN written literally (explicit concatenation, -inf masked max), eval mode, with
-    the weights of `fln`."""
+    """The FLN of docs/design.md §2 written literally (explicit concatenation, -inf masked
+    max), eval mode, with the weights of `fln`."""
     mask = (torch.arange(vox.shape[1])[None] < num[:, None])[..., None]
 
     def fc_bn_relu(m, x):

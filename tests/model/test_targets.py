@@ -1,4 +1,4 @@
-"""Target assignment on hand-made scenes (SPEC section 4)."""
+"""Target assignment on hand-made scenes (docs/design.md §4)."""
 from __future__ import annotations
 
 import numpy as np
