@@ -20,9 +20,9 @@ import numpy as np
 
 from pathlib import Path
 
-from model.evaluation import CLASSES, evaluate_labels, format_table, plot_pr_curves
-from model.geometry import camera_box_corners
-from model.kitti import Labels
+from yolo3d.model.evaluation import CLASSES, evaluate_labels, format_table, plot_pr_curves
+from yolo3d.model.geometry import camera_box_corners
+from yolo3d.model.kitti import Labels
 
 # KITTI's P2, roughly: focal length and principal point in pixels.
 _F, _CU, _CV = 721.5, 609.6, 172.9

@@ -27,12 +27,12 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from export.onnx_export import export_graphs
-from model import kitti
-from model.config import get_config
-from model.dataset import with_batch_index
-from model.networks import Yolo3D, scatter_to_bev
-from model.voxelize import voxelize
+from yolo3d.export.onnx_export import export_graphs
+from yolo3d.model import kitti
+from yolo3d.model.config import get_config
+from yolo3d.model.dataset import with_batch_index
+from yolo3d.model.networks import Yolo3D, scatter_to_bev
+from yolo3d.model.voxelize import voxelize
 
 SAMPLES = Path(__file__).resolve().parents[1] / "samples" / "kitti"
 

@@ -25,8 +25,8 @@ import json
 import numpy as np
 import onnxruntime as ort
 
-from model.config import PAPER_3DNET, get_config
-from model.model_info import layer_table
+from yolo3d.model.config import PAPER_3DNET, get_config
+from yolo3d.model.model_info import layer_table
 
 
 def scaled(layers, first_two: float, rest: float):
@@ -66,7 +66,7 @@ CANDIDATES = {
 def export_all(folder: str) -> list[dict]:
     import torch
 
-    from model.networks import ThreeDNet
+    from yolo3d.model.networks import ThreeDNet
 
     rows = []
     for i, (name, over) in enumerate(CANDIDATES.items()):

@@ -23,8 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model import kitti  # noqa: E402
-from server.pipeline import STAGES, Pipeline  # noqa: E402
+from yolo3d.model import kitti  # noqa: E402
+from yolo3d.server.pipeline import STAGES, Pipeline  # noqa: E402
 
 SAMPLES = Path(__file__).resolve().parents[1] / "samples" / "kitti"
 
@@ -33,10 +33,10 @@ def export_temporary(checkpoint: str | None, preset: str, folder: Path) -> Path:
     """A bundle (fp32 only) of a checkpoint, or of an untrained model of `preset`, in folder."""
     import torch
 
-    from export.bundle import export_bundle
-    from model.config import get_config
-    from model.networks import Yolo3D
-    from model.train import grad_scaler, save_checkpoint
+    from yolo3d.export.bundle import export_bundle
+    from yolo3d.model.config import get_config
+    from yolo3d.model.networks import Yolo3D
+    from yolo3d.model.train import grad_scaler, save_checkpoint
 
     if checkpoint is None:
         config = get_config(preset)

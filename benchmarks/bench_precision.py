@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from model.evaluation import evaluate_labels
-from model.results import predict_split, split_frame_ids
-from server.pipeline import Pipeline
+from yolo3d.model.evaluation import evaluate_labels
+from yolo3d.model.results import predict_split, split_frame_ids
+from yolo3d.server.pipeline import Pipeline
 
 COLUMNS = (("Car", "3d"), ("Car", "bev"), ("Pedestrian", "3d"), ("Cyclist", "3d"))
 

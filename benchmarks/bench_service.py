@@ -36,8 +36,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import load_average  # noqa: E402
-from model import kitti  # noqa: E402
-from server.pipeline import STAGES, Pipeline  # noqa: E402
+from yolo3d.model import kitti  # noqa: E402
+from yolo3d.server.pipeline import STAGES, Pipeline  # noqa: E402
 from tests.serving import serve_process  # noqa: E402
 
 SAMPLES = REPO / "samples" / "kitti"

@@ -12,8 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from model.lidar_sim import cast
-from model.synthetic import SENSOR, build_scene, frame_rng, generate_dataset, generate_frame
+from yolo3d.model.lidar_sim import cast
+from yolo3d.model.synthetic import SENSOR, build_scene, frame_rng, generate_dataset, generate_frame
 
 
 def main() -> None:

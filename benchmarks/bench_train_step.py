@@ -25,12 +25,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import cpu_name, load_average  # noqa: E402
-from model.coding import make_anchors  # noqa: E402
-from model.config import get_config  # noqa: E402
-from model.dataset import KittiDataset, collate  # noqa: E402
-from model.networks import Yolo3D  # noqa: E402
-from model.results import split_frame_ids  # noqa: E402
-from model.train import (cpu_has_native_bf16, dtype_name, forward_dtype, grad_scaler,  # noqa: E402
+from yolo3d.model.coding import make_anchors  # noqa: E402
+from yolo3d.model.config import get_config  # noqa: E402
+from yolo3d.model.dataset import KittiDataset, collate  # noqa: E402
+from yolo3d.model.networks import Yolo3D  # noqa: E402
+from yolo3d.model.results import split_frame_ids  # noqa: E402
+from yolo3d.model.train import (cpu_has_native_bf16, dtype_name, forward_dtype, grad_scaler,  # noqa: E402
                          resolve_device, train_step)
 
 

@@ -42,9 +42,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import cpu_name  # noqa: E402
-from model.config import get_config  # noqa: E402
-from model.kitti import FramePaths, frame_ids, read_velodyne  # noqa: E402
-from model.voxelize import point_features, voxelize  # noqa: E402
+from yolo3d.model.config import get_config  # noqa: E402
+from yolo3d.model.kitti import FramePaths, frame_ids, read_velodyne  # noqa: E402
+from yolo3d.model.voxelize import point_features, voxelize  # noqa: E402
 
 
 def load_spconv():

@@ -17,10 +17,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.evaluation import (DIFFICULTIES, METRICS, MIN_OVERLAP, SETS, evaluate_labels,  # noqa: E402
+from yolo3d.model.evaluation import (DIFFICULTIES, METRICS, MIN_OVERLAP, SETS, evaluate_labels,  # noqa: E402
                               plot_pr_curves)
-from model.results import predict_split, split_frame_ids  # noqa: E402
-from server.pipeline import Pipeline  # noqa: E402
+from yolo3d.model.results import predict_split, split_frame_ids  # noqa: E402
+from yolo3d.server.pipeline import Pipeline  # noqa: E402
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 # What the default-model issue asks of the shipped model (R40, moderate, strict overlaps).

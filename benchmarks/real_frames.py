@@ -18,11 +18,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model import geometry, kitti, pictures  # noqa: E402
-from model.iou import bev_iou_lidar, iou_2d  # noqa: E402
-from model.nms import Detections  # noqa: E402
-from model.results import detections_to_labels, write_results  # noqa: E402
-from server.pipeline import Pipeline  # noqa: E402
+from yolo3d.model import geometry, kitti, pictures  # noqa: E402
+from yolo3d.model.iou import bev_iou_lidar, iou_2d  # noqa: E402
+from yolo3d.model.nms import Detections  # noqa: E402
+from yolo3d.model.results import detections_to_labels, write_results  # noqa: E402
+from yolo3d.server.pipeline import Pipeline  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1] / "samples" / "kitti"
 FRAMES = ("000000", "000001", "000002")

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from model import geometry, kitti
-from model.lidar_sim import infer_rings
-from model.synthetic import generate_frame
+from yolo3d.model import geometry, kitti
+from yolo3d.model.lidar_sim import infer_rings
+from yolo3d.model.synthetic import generate_frame
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO / "samples" / "kitti"

@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from client.sdk import Yolo3DClient
-    from client.models import Detection, DetectResponse
+    from yolo3d.client.sdk import Yolo3DClient
+    from yolo3d.client.models import Detection, DetectResponse
 
 FORMATS = ("table", "json", "kitti")
 CLASS_COLOURS = {"Car": "#e6194b", "Pedestrian": "#4363d8", "Cyclist": "#f58231"}
@@ -85,7 +85,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """The `detect` command -> exit status (see the module's docstring)."""
     try:
-        from client.sdk import Yolo3DConnectionError, Yolo3DError, Yolo3DHTTPError
+        from yolo3d.client.sdk import Yolo3DConnectionError, Yolo3DError, Yolo3DHTTPError
     except ImportError as e:
         return _fail(f"the client needs httpx and pydantic ({e.name} is missing): "
                      "pip install httpx pydantic", 2)
@@ -147,7 +147,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.image_size:
         options.update(image_width=args.image_size[0], image_height=args.image_size[1])
 
-    from client.sdk import Yolo3DClient
+    from yolo3d.client.sdk import Yolo3DClient
 
     with Yolo3DClient(url, timeout=args.timeout, retries=args.retries, api_key=api_key) as client:
         progress, close_bar = _progress_bar(len(files))
@@ -234,7 +234,7 @@ def format_table(file: Path, r: DetectResponse) -> str:
 
 def kitti_lines(r: DetectResponse) -> list[str]:
     """The KITTI result lines of a response to a request with a calib."""
-    from client.sdk import Yolo3DError
+    from yolo3d.client.sdk import Yolo3DError
 
     lines = []
     for d in r.detections:

@@ -29,7 +29,7 @@ import httpx
 import numpy as np
 from pydantic import ValidationError
 
-from client.models import API_VERSION, DetectResponse
+from yolo3d.client.models import API_VERSION, DetectResponse
 
 log = logging.getLogger("yolo3d.client")
 # A library's records are the application's to show: without a handler of the application's,

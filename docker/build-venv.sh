@@ -53,7 +53,7 @@ project)
     fi
     "$venv/bin/python" -I -c "
 import onnxruntime
-from server.bundle import load_bundle
+from yolo3d.server.bundle import load_bundle
 b = load_bundle()  # the shipped default bundle, every graph's hash checked
 print('build-venv: onnxruntime', onnxruntime.__version__, onnxruntime.get_available_providers())
 print('build-venv: default bundle', b.name, b.hash, b.path)

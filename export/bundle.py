@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+from importlib import metadata
 from pathlib import Path
 
 import onnx
 
-from export.onnx_export import OPSET, export_graphs
-from model.config import Config
-from model.manifest import BUNDLE_FORMAT, MANIFEST, sha256
+from yolo3d.export.onnx_export import OPSET, export_graphs
+from yolo3d.model.config import Config
+from yolo3d.model.manifest import BUNDLE_FORMAT, MANIFEST, sha256
 
 PRECISIONS = ("fp32", "fp16", "int8")
 # Frames of the calibration set for int8: enough to see every kind of scene the generator makes.
@@ -91,8 +92,8 @@ def calibration_inputs(vfe_path: Path, data: Path, config: Config, frames: int) 
     velodyne files), featurised by the fp32 VFE."""
     import onnxruntime as ort
 
-    from model import kitti
-    from model.voxelize import voxelize
+    from yolo3d.model import kitti
+    from yolo3d.model.voxelize import voxelize
 
     data = Path(data)
     split = data / "ImageSets" / "train.txt"
@@ -166,8 +167,7 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
     int8 needs `calibration_data` (a KITTI-layout root of synthetic or real frames)."""
     import torch
 
-    from model.train import model_from_checkpoint
-    from yolo3d import __version__
+    from yolo3d.model.train import model_from_checkpoint
 
     bad = set(precisions) - set(PRECISIONS)
     if bad or "fp32" not in precisions:
@@ -222,7 +222,7 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
                       "outputs": {"head": [1, config.head_channels, *config.output_grid]}},
             "grid": {"W": w, "H": h, "D": config.grid_size[2]},
         },
-        "versions": {"yolo3d": __version__, "torch": str(torch.__version__),
+        "versions": {"yolo3d": metadata.version("yolo3d"), "torch": str(torch.__version__),
                      "onnx": onnx.__version__, "opset": OPSET,
                      "onnxruntime": _ort_version()},
         "training": training_summary(state),

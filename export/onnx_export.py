@@ -20,8 +20,8 @@ import onnx
 import torch
 from onnx import TensorProto, helper
 
-from model.config import Config
-from model.networks import Yolo3D
+from yolo3d.model.config import Config
+from yolo3d.model.networks import Yolo3D
 
 OPSET = 18  # ScatterND 'add' (16+), ScatterElements 'max' and Split's num_outputs (18)
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.config import TrainConfig
-from model.geometry import points_in_boxes, wrap_angle
+from yolo3d.model.config import TrainConfig
+from yolo3d.model.geometry import points_in_boxes, wrap_angle
 
 
 def flip_y(points: np.ndarray, boxes: np.ndarray):

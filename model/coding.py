@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.config import Config
-from model.geometry import wrap_angle
+from yolo3d.model.config import Config
+from yolo3d.model.geometry import wrap_angle
 
 BOX_CODE = 7  # t_x, t_y, t_z, t_w, t_l, t_h, t_yaw
 

@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model import geometry, kitti
-from model.augment import augment
-from model.coding import make_anchors
-from model.config import Config
-from model.targets import assign_targets
-from model.voxelize import voxelize
+from yolo3d.model import geometry, kitti
+from yolo3d.model.augment import augment
+from yolo3d.model.coding import make_anchors
+from yolo3d.model.config import Config
+from yolo3d.model.targets import assign_targets
+from yolo3d.model.voxelize import voxelize
 
 NEIGHBOURS = {"Van": "Car", "Person_sitting": "Pedestrian"}
 

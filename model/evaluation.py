@@ -24,9 +24,9 @@ from types import MappingProxyType
 
 import numpy as np
 
-from model.iou import (camera_boxes, camera_to_bev, intersection_over_first_2d_pairs,
+from yolo3d.model.iou import (camera_boxes, camera_to_bev, intersection_over_first_2d_pairs,
                        iou_2d_pairs, iou_3d_camera_from_bev, rect_intersection_area_pairs)
-from model.kitti import Labels, read_image_set, read_labels
+from yolo3d.model.kitti import Labels, read_image_set, read_labels
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 DIFFICULTIES = ("easy", "moderate", "hard")

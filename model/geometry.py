@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.kitti import Calib, Labels
+from yolo3d.model.kitti import Calib, Labels
 
 # Unit corners in the object's own frame (x along l, y along w, z up): see the module docstring.
 _UNIT_CORNERS = np.array(

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import torch
 
-from model.coding import BOX_CODE
-from model.config import Config
+from yolo3d.model.coding import BOX_CODE
+from yolo3d.model.config import Config
 
 
 def split_head(head: torch.Tensor, config: Config) -> torch.Tensor:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from model.config import Config
+from yolo3d.model.config import Config
 
 
 @dataclass(frozen=True)

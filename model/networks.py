@@ -13,7 +13,7 @@ import math
 import torch
 from torch import nn
 
-from model.config import Config
+from yolo3d.model.config import Config
 
 
 def full_precision(device_type: str) -> contextlib.AbstractContextManager:

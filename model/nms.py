@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.iou import lidar_to_bev, rect_iou_pairs, within_reach
+from yolo3d.model.iou import lidar_to_bev, rect_iou_pairs, within_reach
 
 # Candidates per class kept for NMS, by score. Bounds the pairwise work (and memory) when a low
 # threshold (evaluation uses 0.05) lets thousands of anchors through.

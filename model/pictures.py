@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model import geometry, kitti
-from model.config import Config
+from yolo3d.model import geometry, kitti
+from yolo3d.model.config import Config
 
 GT_COLOUR = "#2ecc40"
 PRED_COLOUR = "#ff2d2d"

@@ -8,9 +8,9 @@ from typing import Callable
 
 import numpy as np
 
-from model import geometry, kitti
-from model.config import Config
-from model.nms import Detections
+from yolo3d.model import geometry, kitti
+from yolo3d.model.config import Config
+from yolo3d.model.nms import Detections
 
 # points (N, 4) float32 -> Detections
 Detector = Callable[[np.ndarray], Detections]

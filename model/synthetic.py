@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model import geometry, kitti
-from model.lidar_sim import Ground, SceneBuilder, Sensor, cast
+from yolo3d.model import geometry, kitti
+from yolo3d.model.lidar_sim import Ground, SceneBuilder, Sensor, cast
 
 # ---- the numbers that define the world -------------------------------------------------------
 

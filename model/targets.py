@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.coding import anchor_classes, anchor_cell_size, encode
-from model.config import Config
-from model.iou import bev_iou_lidar, lidar_to_bev, rect_iou_pairs, within_reach
+from yolo3d.model.coding import anchor_classes, anchor_cell_size, encode
+from yolo3d.model.config import Config
+from yolo3d.model.iou import bev_iou_lidar, lidar_to_bev, rect_iou_pairs, within_reach
 
 
 @dataclass

@@ -28,16 +28,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.coding import decode_candidates, decode_head, make_anchors
-from model.config import Config
-from model.dataset import KittiDataset, collate, with_batch_index
-from model.evaluation import evaluate_labels
-from model.loss import yolo_loss
-from model.networks import Yolo3D
-from model.nms import select_detections
-from model.results import predict_split, split_frame_ids, write_results
-from model.targets import ignore_mask
-from model.voxelize import voxelize
+from yolo3d.model.coding import decode_candidates, decode_head, make_anchors
+from yolo3d.model.config import Config
+from yolo3d.model.dataset import KittiDataset, collate, with_batch_index
+from yolo3d.model.evaluation import evaluate_labels
+from yolo3d.model.loss import yolo_loss
+from yolo3d.model.networks import Yolo3D
+from yolo3d.model.nms import select_detections
+from yolo3d.model.results import predict_split, split_frame_ids, write_results
+from yolo3d.model.targets import ignore_mask
+from yolo3d.model.voxelize import voxelize
 
 CHECKPOINT_FORMAT = "yolo3d-checkpoint-1"
 LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "total")

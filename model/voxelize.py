@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.config import Config
+from yolo3d.model.config import Config
 
 # Points per row of the range test: the comparison runs over rows of this many points so that
 # NumPy's inner loop is long and vectorised instead of 4 values long.

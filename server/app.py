@@ -33,13 +33,13 @@ from starlette.datastructures import Headers
 from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect
 
-from model import geometry, kitti
-from server.bundle import BundleError
-from server.metrics import Metrics
-from server.pipeline import Pipeline, PipelineResult
-from server.schemas import (CameraBox, DetectResponse, Detection, ErrorResponse, ModelRef,
+from yolo3d.model import geometry, kitti
+from yolo3d.server.bundle import BundleError
+from yolo3d.server.metrics import Metrics
+from yolo3d.server.pipeline import Pipeline, PipelineResult
+from yolo3d.server.schemas import (CameraBox, DetectResponse, Detection, ErrorResponse, ModelRef,
                             PointCounts, Timings)
-from server.settings import Settings
+from yolo3d.server.settings import Settings
 
 log = logging.getLogger("yolo3d.server")
 FLOAT32 = 4
@@ -120,7 +120,7 @@ def load_pipeline(settings: Settings) -> Pipeline:
 
 
 def create_app(settings: Settings | None = None, pipeline: Pipeline | None = None) -> FastAPI:
-    """The app; `uvicorn --factory server.app:create_app` builds it from YOLO3D_* variables."""
+    """The app; `uvicorn --factory yolo3d.server.app:create_app` builds it from YOLO3D_* variables."""
     settings = settings or Settings()
     service = Service(settings)
 

@@ -13,8 +13,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from model.config import Config
-from model.manifest import BUNDLE_FORMAT, GRAPHS, MANIFEST, sha256
+from yolo3d.model.config import Config
+from yolo3d.model.manifest import BUNDLE_FORMAT, GRAPHS, MANIFEST, sha256
 
 __all__ = ["BUNDLE_FORMAT", "DEFAULT_BUNDLE", "MANIFEST", "Bundle", "BundleError", "load_bundle",
            "sha256"]

@@ -22,11 +22,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model.coding import decode_candidates, make_anchors
-from model.config import Config
-from model.nms import Detections, select_detections
-from model.voxelize import Voxels, voxelize
-from server.bundle import Bundle, BundleError, load_bundle
+from yolo3d.model.coding import decode_candidates, make_anchors
+from yolo3d.model.config import Config
+from yolo3d.model.nms import Detections, select_detections
+from yolo3d.model.voxelize import Voxels, voxelize
+from yolo3d.server.bundle import Bundle, BundleError, load_bundle
 
 PROVIDERS = ("auto", "cuda", "openvino", "cpu")
 PRECISIONS = ("auto", "fp32", "fp16", "bf16", "int8")

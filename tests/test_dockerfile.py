@@ -376,7 +376,10 @@ def test_source_stage_holds_the_whole_project():
         assert not options
         for src in sources:
             dests.add(os.path.normpath(src))
-    packages = PYPROJECT["tool"]["setuptools"]["packages"]
+    # Each package's folder: its package-dir mapping (yolo3d.model is model/), else its path.
+    folders = PYPROJECT["tool"]["setuptools"].get("package-dir", {})
+    packages = [folders.get(p, p.replace(".", "/")) for p in
+                PYPROJECT["tool"]["setuptools"]["packages"]]
     need = {"pyproject.toml", PYPROJECT["project"]["readme"], *packages}
     assert need <= dests, f"the source stage lacks {sorted(need - dests)}"
 
@@ -603,14 +606,27 @@ def test_image_venv_is_exactly_the_pins_without_torch(image):
     assert installed == want
     r = image.python("-c", "import torch")
     assert r.returncode != 0 and "No module named 'torch'" in r.stderr
-    r = image.python("-c", "import onnxruntime as o, server; print(o.get_available_providers()); "
-                           "print(server.__file__)")
+    r = image.python("-c", "import onnxruntime as o, yolo3d.server as s; "
+                           "print(o.get_available_providers()); print(s.__file__)")
     assert r.returncode == 0, r.stderr
     providers, where = r.stdout.splitlines()
     if "onnxruntime-openvino" in pins("cpu"):
         assert "OpenVINOExecutionProvider" in providers
     assert Path(where).is_relative_to(image.venv), "the package must come from the image's venv"
     assert (Path(where).parent / "bundles" / "default" / "model.json").is_file()
+
+
+def test_the_project_installs_one_top_level_package(image):
+    """What the wheel puts in site-packages (its RECORD): yolo3d/ and its metadata, and the
+    console script; no `model`, `server`, `client` or `export` that another package could
+    collide with."""
+    site = next(image.venv.glob("lib/python*/site-packages"))
+    (record,) = site.glob("yolo3d-*.dist-info/RECORD")
+    tops = {Path(line.split(",")[0]).parts[0] for line in record.read_text().splitlines()}
+    tops = {t for t in tops if not t.endswith(".dist-info") and t != ".."}  # ../../bin/yolo3d
+    assert tops == {"yolo3d"}, tops
+    for sub in ("model", "export", "server", "client"):
+        assert (site / "yolo3d" / sub / "__init__.py").is_file(), sub
 
 
 def test_serves_on_all_interfaces(served):
@@ -630,7 +646,8 @@ def test_serves_the_shipped_bundle_on_openvino(served, image):
     base, _, _ = served
     info = _get(base + "/v1/model")
     site = next(image.venv.glob("lib/python*/site-packages"))
-    shipped = json.loads((site / "server" / "bundles" / "default" / "model.json").read_text())
+    shipped = json.loads((site / "yolo3d" / "server" / "bundles" / "default" / "model.json")
+                         .read_text())
     assert info["name"] == shipped["name"]
     assert info["manifest"] == shipped
     if "onnxruntime-openvino" in pins("cpu"):  # `auto` picks the OpenVINO EP in this image

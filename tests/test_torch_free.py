@@ -9,8 +9,8 @@ from tests.conftest import REPO
 
 # Modules that are torch's side of the project (networks, training, export) and may import it.
 # Everything else under these packages is checked.
-TORCH_SIDE = ("model.networks", "model.targets", "model.loss", "model.dataset", "model.train",
-              "export")
+TORCH_SIDE = tuple(f"yolo3d.{m}" for m in ("model.networks", "model.targets", "model.loss",
+                                            "model.dataset", "model.train", "export"))
 
 BLOCKER = textwrap.dedent(
     """
@@ -43,7 +43,9 @@ def test_core_server_client_import_without_torch():
         import importlib, pkgutil
         torch_side = {TORCH_SIDE!r}
         checked = []
-        for pkg_name in ("model", "server", "client", "yolo3d"):
+        # Each sub-package is walked from its own folder: in an editable install they are the
+        # repository's root folders, not folders of yolo3d/.
+        for pkg_name in ("yolo3d", "yolo3d.model", "yolo3d.server", "yolo3d.client"):
             pkg = importlib.import_module(pkg_name)
             checked.append(pkg_name)
             for info in pkgutil.walk_packages(pkg.__path__, pkg_name + "."):
@@ -58,8 +60,8 @@ def test_core_server_client_import_without_torch():
     assert r.returncode == 0, r.stderr
     checked = r.stdout.split()
     for must in ("model.config", "model.kitti", "model.geometry", "model.pictures", "server",
-                 "client", "yolo3d.cli"):
-        assert must in checked
+                 "server.app", "client", "client.sdk", "cli"):
+        assert "yolo3d." + must in checked
 
 
 def test_cli_help_without_torch():
@@ -74,11 +76,12 @@ def test_client_imports_nothing_of_the_other_packages():
     r = _run(
         """
         import importlib, pkgutil, sys
-        import client
-        for info in pkgutil.walk_packages(client.__path__, "client."):
+        import yolo3d.client
+        for info in pkgutil.walk_packages(yolo3d.client.__path__, "yolo3d.client."):
             importlib.import_module(info.name)
-        from client import DetectResponse, Yolo3DClient  # the lazy names resolve too
-        others = sorted(m for m in sys.modules if m.split(".")[0] in ("model", "server", "export"))
+        from yolo3d.client import DetectResponse, Yolo3DClient  # the lazy names resolve too
+        others = sorted(m for m in sys.modules if m.split(".")[:2] in (
+            ["yolo3d", "model"], ["yolo3d", "server"], ["yolo3d", "export"], ["yolo3d", "cli"]))
         assert not others, others
         """
     )

@@ -10,7 +10,7 @@ from yolo3d import __version__
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from model.synthetic import generate_dataset
+    from yolo3d.model.synthetic import generate_dataset
 
     summary = generate_dataset(Path(args.out), frames=args.frames, seed=args.seed,
                                workers=args.workers, val_fraction=args.val_fraction)
@@ -19,7 +19,7 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _show(args: argparse.Namespace) -> int:
-    from model.pictures import render_frame
+    from yolo3d.model.pictures import render_frame
 
     written = render_frame(Path(args.data), args.frame, Path(args.out),
                            predictions=Path(args.pred) if args.pred else None,
@@ -32,7 +32,7 @@ def _show(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     import json
 
-    from model.evaluation import evaluate, format_table, plot_pr_curves
+    from yolo3d.model.evaluation import evaluate, format_table, plot_pr_curves
 
     result = evaluate(Path(args.gt), Path(args.pred),
                       split_file=Path(args.split) if args.split else None,
@@ -49,8 +49,8 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _model_info(args: argparse.Namespace) -> int:
-    from model.config import get_config
-    from model.model_info import format_model_info
+    from yolo3d.model.config import get_config
+    from yolo3d.model.model_info import format_model_info
 
     print(format_model_info(get_config(args.preset)))
     return 0
@@ -61,7 +61,7 @@ def _train_config(args: argparse.Namespace):
     import dataclasses
     import json
 
-    from model.config import Config, get_config
+    from yolo3d.model.config import Config, get_config
 
     config = get_config(args.preset)
     if args.config:
@@ -85,7 +85,7 @@ def _train_config(args: argparse.Namespace):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from model.train import RunOptions, train
+    from yolo3d.model.train import RunOptions, train
 
     config, overrides = _train_config(args)
     opts = RunOptions(data=Path(args.data), out=Path(args.out), resume=args.resume,
@@ -99,16 +99,16 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _predict(args: argparse.Namespace) -> int:
-    from model.results import predict_split, split_frame_ids, write_results
+    from yolo3d.model.results import predict_split, split_frame_ids, write_results
 
     ids = split_frame_ids(Path(args.data), args.split)
     if args.checkpoint:  # the PyTorch model, as training validates it
-        from model.train import predict_to_dir
+        from yolo3d.model.train import predict_to_dir
 
         n = predict_to_dir(Path(args.checkpoint), Path(args.data), args.split, Path(args.out),
                            score_threshold=args.score_threshold, device=args.device)
     else:  # the bundle, through the very pipeline the server runs
-        from server.pipeline import Pipeline
+        from yolo3d.server.pipeline import Pipeline
 
         pipeline = Pipeline(args.model, provider=args.provider, precision=args.precision)
         thr = (pipeline.config.eval_score_threshold if args.score_threshold is None
@@ -124,14 +124,14 @@ def _predict(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from export.bundle import export_bundle
+    from yolo3d.export.bundle import export_bundle
 
     precisions = tuple(p.strip() for p in args.precisions.split(","))
     manifest = export_bundle(Path(args.checkpoint), Path(args.out), name=args.name,
                              precisions=precisions,
                              calibration_data=Path(args.calibration_data) if args.calibration_data else None,
                              progress=True)
-    from server.bundle import load_bundle
+    from yolo3d.server.bundle import load_bundle
 
     bundle = load_bundle(manifest.parent)  # what the server will check, checked now
     print(f"bundle {bundle.name}: preset {bundle.preset}, precisions {', '.join(bundle.precisions)}, "
@@ -145,9 +145,9 @@ def _serve(args: argparse.Namespace) -> int:
 
     import signal
 
-    from server.bundle import load_bundle
-    from server.pipeline import resolve_runtime
-    from server.settings import Settings
+    from yolo3d.server.bundle import load_bundle
+    from yolo3d.server.pipeline import resolve_runtime
+    from yolo3d.server.settings import Settings
 
     given = {k: getattr(args, k) for k in ("model", "host", "port", "workers", "provider",
                                            "precision", "threads") if getattr(args, k) is not None}
@@ -162,7 +162,7 @@ def _serve(args: argparse.Namespace) -> int:
                   timeout_graceful_shutdown=30, timeout_keep_alive=5)
     pipeline = None
     if settings.workers == 1:
-        from server.app import create_app, load_pipeline
+        from yolo3d.server.app import create_app, load_pipeline
 
         # Loaded before the port is bound, so that a bundle failing at load time (a graph's
         # embedded config or role, onnxruntime refusing a file) is one line and exit 2 too.
@@ -178,12 +178,12 @@ def _serve(args: argparse.Namespace) -> int:
         # Each worker process builds its own app, from the environment.
         for key, value in given.items():
             os.environ[f"YOLO3D_{key.upper()}"] = str(value)
-        uvicorn.run("server.app:create_app", factory=True, workers=settings.workers, **common)
+        uvicorn.run("yolo3d.server.app:create_app", factory=True, workers=settings.workers, **common)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from model.config import TRAIN_PRECISIONS  # torch-free, like the parser
+    from yolo3d.model.config import TRAIN_PRECISIONS  # torch-free, like the parser
     parser = argparse.ArgumentParser(prog="yolo3d", description="3D YOLO: LiDAR 3D object detection (synthetic data, training, KITTI evaluation, serving).")
     parser.add_argument("--version", action="version", version=f"yolo3d {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -286,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per session")
     p.set_defaults(func=_serve)
 
-    from client.command import add_parser as add_detect_parser
+    from yolo3d.client.command import add_parser as add_detect_parser
 
     add_detect_parser(sub)
 

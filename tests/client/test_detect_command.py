@@ -11,8 +11,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from client.command import CLASS_COLOURS, add_parser, bev_corners, render_bev
-from client.models import Detection
+from yolo3d.client.command import CLASS_COLOURS, add_parser, bev_corners, render_bev
+from yolo3d.client.models import Detection
 from tests.conftest import REPO
 from tests.serving import free_port
 
@@ -55,7 +55,7 @@ def test_table_has_a_row_per_detection_and_a_summary(server_url, kitti_root, cap
 
 
 def test_json_is_the_servers_answer_with_the_file(server_url, kitti_root, capsys):
-    from client import Yolo3DClient
+    from yolo3d.client import Yolo3DClient
 
     status, out, err = _detect(capsys, _frame(kitti_root, "000002"), "--url", server_url,
                                "--format", "json", "--corners", "--score-threshold", "0.2")
@@ -85,7 +85,7 @@ def test_kitti_lines_need_a_calib_and_use_the_servers_lines(server_url, kitti_ro
     assert err.startswith("yolo3d detect: error: --format kitti needs --calib")
     assert len(err.strip().splitlines()) == 1
 
-    from client import Yolo3DClient
+    from yolo3d.client import Yolo3DClient
 
     with Yolo3DClient(server_url) as client:
         want = client.detect(_frame(kitti_root, "000001"), score_threshold=0.2,
@@ -276,7 +276,7 @@ def test_registering_the_command_needs_neither_httpx_nor_pydantic():
                 return None
 
         sys.meta_path.insert(0, Block())
-        from client.command import add_parser
+        from yolo3d.client.command import add_parser
         parser = argparse.ArgumentParser(prog="yolo3d")
         add_parser(parser.add_subparsers(dest="command"))
         args = parser.parse_args(["detect", "x.bin", "--url", "http://127.0.0.1:9"])

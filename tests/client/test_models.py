@@ -5,7 +5,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from client import models
+from yolo3d.client import models
 
 MODELS = ("DetectResponse", "Detection", "CameraBox", "PointCounts", "Timings", "ModelRef")
 

@@ -18,7 +18,7 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 import pytest
 
-from client import (
+from yolo3d.client import (
     AsyncYolo3DClient,
     DetectResponse,
     Yolo3DClient,
@@ -26,7 +26,7 @@ from client import (
     Yolo3DError,
     Yolo3DHTTPError,
 )
-from client.sdk import calib_text, points_payload, retry_after_seconds, retry_delay
+from yolo3d.client.sdk import calib_text, points_payload, retry_after_seconds, retry_delay
 from tests.serving import free_port, serve
 
 FRAMES = ("000000", "000001", "000002")
@@ -388,7 +388,7 @@ def test_detect_many_marks_the_failed_item_and_can_collect_failures():
 # -------------------------------------------------------------------- the real yolo3d server --
 
 def test_three_real_frames_give_what_the_served_pipeline_gives(server_url, kitti_root):
-    from server.pipeline import Pipeline
+    from yolo3d.server.pipeline import Pipeline
 
     pipeline = Pipeline(None, provider="cpu")  # the shipped bundle, as the server runs it
     with Yolo3DClient(server_url) as client:

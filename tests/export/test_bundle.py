@@ -9,13 +9,13 @@ import onnx
 import pytest
 import torch
 
-from export.bundle import export_bundle
-from model import kitti
-from model.coding import make_anchors
-from model.config import Config
-from model.train import load_checkpoint, model_from_checkpoint, predict_points
-from server.bundle import load_bundle, sha256
-from server.pipeline import Pipeline
+from yolo3d.export.bundle import export_bundle
+from yolo3d.model import kitti
+from yolo3d.model.coding import make_anchors
+from yolo3d.model.config import Config
+from yolo3d.model.train import load_checkpoint, model_from_checkpoint, predict_points
+from yolo3d.server.bundle import load_bundle, sha256
+from yolo3d.server.pipeline import Pipeline
 from tests.conftest import REPO, SAMPLE_IDS
 from yolo3d.cli import main
 
@@ -95,8 +95,8 @@ def test_served_pipeline_gives_pytorchs_detections(bundle_dir, clouds):
 
 
 def test_head_parity(bundle_dir, clouds):
-    from model.dataset import with_batch_index
-    from model.voxelize import voxelize
+    from yolo3d.model.dataset import with_batch_index
+    from yolo3d.model.voxelize import voxelize
 
     model, config, _ = model_from_checkpoint(CHECKPOINT)
     pipeline = Pipeline(bundle_dir, provider="cpu", precision="fp32")

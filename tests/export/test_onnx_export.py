@@ -7,12 +7,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from export.onnx_export import OPSET, export_graphs
-from model import kitti
-from model.config import get_config
-from model.dataset import with_batch_index
-from model.networks import Yolo3D
-from model.voxelize import voxelize
+from yolo3d.export.onnx_export import OPSET, export_graphs
+from yolo3d.model import kitti
+from yolo3d.model.config import get_config
+from yolo3d.model.dataset import with_batch_index
+from yolo3d.model.networks import Yolo3D
+from yolo3d.model.voxelize import voxelize
 from tests.conftest import SAMPLE_IDS
 
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model import augment as aug
-from model import geometry as g
-from model import kitti
+from yolo3d.model import augment as aug
+from yolo3d.model import geometry as g
+from yolo3d.model import kitti
 from tests.conftest import SAMPLE_IDS
 
 

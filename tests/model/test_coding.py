@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model import coding
-from model.config import get_config
-from model.geometry import wrap_angle
+from yolo3d.model import coding
+from yolo3d.model.config import get_config
+from yolo3d.model.geometry import wrap_angle
 
 
 @pytest.mark.parametrize("preset,grid", [("paper", (100, 88)), ("fast", (50, 44))])

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from model.config import Config, get_config
+from yolo3d.model.config import Config, get_config
 
 
 def test_paper_preset_is_the_thesis():

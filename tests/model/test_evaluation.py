@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from model import geometry
-from model.evaluation import (CLASSES, DIFFICULTIES, METRICS, MIN_OVERLAP, SETS, EvalResult,
+from yolo3d.model import geometry
+from yolo3d.model.evaluation import (CLASSES, DIFFICULTIES, METRICS, MIN_OVERLAP, SETS, EvalResult,
                               evaluate, evaluate_labels, format_table, plot_pr_curves)
-from model.kitti import Labels, format_labels, parse_labels, read_labels
+from yolo3d.model.kitti import Labels, format_labels, parse_labels, read_labels
 
 # ---- building frames ---------------------------------------------------------------------
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon, box as shapely_box
 
-from model import geometry
-from model.iou import (bev_iou_camera, bev_iou_lidar, camera_boxes, camera_to_bev,
+from yolo3d.model import geometry
+from yolo3d.model.iou import (bev_iou_camera, bev_iou_lidar, camera_boxes, camera_to_bev,
                        intersection_over_first_2d, intersection_over_first_2d_pairs, iou_2d,
                        iou_2d_pairs, iou_3d_camera, iou_3d_camera_pairs, iou_3d_lidar,
                        rect_corners, rect_intersection_area, rect_intersection_area_pairs,

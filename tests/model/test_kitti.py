@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model import kitti
+from yolo3d.model import kitti
 from tests.conftest import SAMPLE_IDS
 
 
@@ -129,7 +129,7 @@ def test_the_real_set_reads_and_its_labelled_boxes_hold_their_points(kitti_real_
     brought into the LiDAR frame through its own frame's calibration, holds LiDAR points: a
     wrong transform or box convention puts boxes beside the objects. (The few empty boxes of
     the set are all beyond 45 m and partly occluded.)"""
-    from model import geometry
+    from yolo3d.model import geometry
 
     ids = kitti.read_image_set(kitti_real_root / "ImageSets" / "trainval.txt")
     assert len(ids) == 92 and kitti.frame_ids(kitti_real_root) == sorted(ids)

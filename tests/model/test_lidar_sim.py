@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from model import lidar_sim as ls
+from yolo3d.model import lidar_sim as ls
 
 FLAT = ls.Ground(h0=1.73)
 

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from model import coding
-from model.config import get_config
-from model.loss import split_head, yolo_loss
-from model.targets import assign_targets
+from yolo3d.model import coding
+from yolo3d.model.config import get_config
+from yolo3d.model.loss import split_head, yolo_loss
+from yolo3d.model.targets import assign_targets
 
 CFG = get_config("fast")
 ANCHORS = coding.make_anchors(CFG)

@@ -4,9 +4,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.config import get_config
-from model.model_info import layer_table
-from model.networks import FeatureLearningNetwork, ThreeDNet, Yolo3D, scatter_to_bev
+from yolo3d.model.config import get_config
+from yolo3d.model.model_info import layer_table
+from yolo3d.model.networks import FeatureLearningNetwork, ThreeDNet, Yolo3D, scatter_to_bev
 
 
 def _voxels(n=50, t=8, seed=0):

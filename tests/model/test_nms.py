@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from model.geometry import bev_corners
-from model.nms import rotated_nms, select_detections
+from yolo3d.model.geometry import bev_corners
+from yolo3d.model.nms import rotated_nms, select_detections
 
 
 def _reference_nms(boxes, scores, thr):

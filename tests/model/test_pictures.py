@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model import kitti, pictures
+from yolo3d.model import kitti, pictures
 
 
 def test_bev_raster_places_points_and_keeps_the_highest():

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from model import geometry, kitti, lidar_sim, synthetic
+from yolo3d.model import geometry, kitti, lidar_sim, synthetic
 from yolo3d import cli
 
 SEED = 7

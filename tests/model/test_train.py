@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from model import kitti
-from model import train as train_module
-from model.config import get_config
-from model.dataset import KittiDataset, collate, load_frame
-from model.synthetic import generate_dataset
-from model.train import (RunOptions, cpu_has_native_bf16, forward_dtype, load_checkpoint,
+from yolo3d.model import kitti
+from yolo3d.model import train as train_module
+from yolo3d.model.config import get_config
+from yolo3d.model.dataset import KittiDataset, collate, load_frame
+from yolo3d.model.synthetic import generate_dataset
+from yolo3d.model.train import (RunOptions, cpu_has_native_bf16, forward_dtype, load_checkpoint,
                          lr_at, model_from_checkpoint, train)
 from tests.conftest import REPO
 

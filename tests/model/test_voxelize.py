@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model import voxelize as vz
-from model.config import Config, get_config
-from model.kitti import FramePaths, read_velodyne
-from model.voxelize import Voxels, point_features, voxelize
+from yolo3d.model import voxelize as vz
+from yolo3d.model.config import Config, get_config
+from yolo3d.model.kitti import FramePaths, read_velodyne
+from yolo3d.model.voxelize import Voxels, point_features, voxelize
 from tests.conftest import SAMPLE_IDS
 
 

@@ -42,9 +42,9 @@ import httpx
 import numpy as np
 import pytest
 
-from model import kitti
-from server.bundle import DEFAULT_BUNDLE, sha256
-from server.pipeline import Pipeline
+from yolo3d.model import kitti
+from yolo3d.server.bundle import DEFAULT_BUNDLE, sha256
+from yolo3d.server.pipeline import Pipeline
 from tests.conftest import KITTI_SAMPLES, REPO, SAMPLE_IDS
 from tests.serving import free_port, read_answer, serve_process
 
@@ -449,8 +449,8 @@ def test_the_api_key_guards_every_route_but_health_and_docs(guarded):
             assert c.get(path).status_code == 200, path
     # No route escapes the schema (include_in_schema=False) and so this check: the app's own
     # route table holds only the schema's paths and FastAPI's docs pages.
-    from server.app import create_app
-    from server.settings import Settings
+    from yolo3d.server.app import create_app
+    from yolo3d.server.settings import Settings
 
     app = create_app(Settings(api_key=KEY))
     served = {r.path for r in app.routes}

@@ -22,12 +22,12 @@ from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from model.config import Config, get_config
-from model.iou import bev_iou_lidar
-from model.nms import rotated_nms, select_detections
-from model.voxelize import voxelize
-from server.app import ClientError, _parse_points
-from server.pipeline import Pipeline
+from yolo3d.model.config import Config, get_config
+from yolo3d.model.iou import bev_iou_lidar
+from yolo3d.model.nms import rotated_nms, select_detections
+from yolo3d.model.voxelize import voxelize
+from yolo3d.server.app import ClientError, _parse_points
+from yolo3d.server.pipeline import Pipeline
 
 F32_MAX = float(np.finfo(np.float32).max)
 NAN, INF = float("nan"), float("inf")

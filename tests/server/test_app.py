@@ -31,11 +31,11 @@ import httpx
 import numpy as np
 import pytest
 
-from model import geometry, kitti
-from model.config import Config
-from server.bundle import DEFAULT_BUNDLE, sha256
-from server.pipeline import Pipeline, PipelineResult
-from server.settings import Settings
+from yolo3d.model import geometry, kitti
+from yolo3d.model.config import Config
+from yolo3d.server.bundle import DEFAULT_BUNDLE, sha256
+from yolo3d.server.pipeline import Pipeline, PipelineResult
+from yolo3d.server.settings import Settings
 from tests.conftest import REPO, SAMPLE_IDS
 from tests.serving import free_port, read_answer, serve, wait_ready
 

@@ -6,8 +6,8 @@ import shutil
 
 import pytest
 
-from server.bundle import DEFAULT_BUNDLE, MANIFEST, BundleError, load_bundle, sha256
-from server.pipeline import Pipeline
+from yolo3d.server.bundle import DEFAULT_BUNDLE, MANIFEST, BundleError, load_bundle, sha256
+from yolo3d.server.pipeline import Pipeline
 
 
 @pytest.fixture
