@@ -42,7 +42,7 @@ from yolo3d.server.schemas import (CameraBox, DetectResponse, Detection, ErrorRe
 from yolo3d.server.settings import Settings
 
 log = logging.getLogger("yolo3d.server")
-FLOAT32 = 4
+FLOAT32_BYTES = 4
 KNOWN_PATHS = ("/v1/detect", "/v1/model", "/healthz", "/readyz", "/metrics")
 ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 408, 413, 415, 422, 503)}
 
@@ -352,7 +352,7 @@ async def _read_upload(request: Request, settings: Settings) -> tuple[bytes, str
 def _parse_points(body: bytes, point_dims: int, reflectance_scale: float,
                   max_points: int) -> np.ndarray:
     """Raw little-endian float32 rows -> points (N, 4) float32 (x, y, z, reflectance 0..1)."""
-    row = FLOAT32 * point_dims
+    row = FLOAT32_BYTES * point_dims
     if len(body) % row:
         raise ClientError(400, f"body of {len(body)} bytes is not a whole number of points: "
                                f"{point_dims} float32 columns make {row} bytes per point "
