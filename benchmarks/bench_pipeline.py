@@ -34,9 +34,10 @@ def export_temporary(checkpoint: str | None, preset: str, folder: Path) -> Path:
     import torch
 
     from yolo3d.export.bundle import export_bundle
+    from yolo3d.model.checkpoint import save_checkpoint
     from yolo3d.model.config import get_config
     from yolo3d.model.networks import Yolo3D
-    from yolo3d.model.train import grad_scaler, save_checkpoint
+    from yolo3d.model.train import grad_scaler
 
     if checkpoint is None:
         config = get_config(preset)

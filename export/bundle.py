@@ -167,7 +167,7 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
     int8 needs `calibration_data` (a KITTI-layout root of synthetic or real frames)."""
     import torch
 
-    from yolo3d.model.train import model_from_checkpoint
+    from yolo3d.model.checkpoint import model_from_checkpoint
 
     bad = set(precisions) - set(PRECISIONS)
     if bad or "fp32" not in precisions:

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from yolo3d.model.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from yolo3d.model.coding import decode_candidates, decode_head, make_anchors
 from yolo3d.model.config import Config
 from yolo3d.model.dataset import KittiDataset, collate, with_batch_index
@@ -39,7 +40,6 @@ from yolo3d.model.results import predict_split, split_frame_ids, write_results
 from yolo3d.model.targets import ignore_mask
 from yolo3d.model.voxelize import voxelize
 
-CHECKPOINT_FORMAT = "yolo3d-checkpoint-1"
 LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "total")
 # loss.png is redrawn after an epoch only if this long has passed since the last drawing (and
 # always after the last epoch of a run): drawing takes about half a second, as long as a whole
@@ -227,48 +227,6 @@ def _plot_losses(steps_csv: Path, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
-
-
-def save_checkpoint(path: Path, model: nn.Module, optimizer, scaler, config: Config, epoch: int,
-                    step: int, best: float, history: list[dict], data: str) -> None:
-    state = {
-        "format": CHECKPOINT_FORMAT,
-        "config": config.to_dict(),
-        "model": model.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "scaler": scaler.state_dict(),
-        "epoch": epoch,
-        "step": step,
-        "best": best,
-        "history": history,
-        "data": data,
-        "torch": str(torch.__version__),
-    }
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)  # a crash mid-write never leaves a torn checkpoint
-
-
-def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> dict:
-    """A checkpoint, loaded with weights_only=True; a clear error when it is not one of ours."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"checkpoint {path} not found")
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # torch raises several types for a corrupt or foreign file
-        raise ValueError(f"{path} is not a readable yolo3d checkpoint: {e}") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a yolo3d checkpoint (format {CHECKPOINT_FORMAT})")
-    return state
-
-
-def model_from_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[Yolo3D, Config, dict]:
-    state = load_checkpoint(path, device)
-    config = Config.from_dict(state["config"])
-    model = Yolo3D(config).to(device)
-    model.load_state_dict(state["model"])
-    return model.eval(), config, state
 
 
 def train(config: Config, opts: RunOptions) -> dict:

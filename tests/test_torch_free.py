@@ -10,7 +10,8 @@ from tests.conftest import REPO
 # Modules that are torch's side of the project (networks, training, export) and may import it.
 # Everything else under these packages is checked.
 TORCH_SIDE = tuple(f"yolo3d.{m}" for m in ("model.networks", "model.targets", "model.loss",
-                                            "model.dataset", "model.train", "export"))
+                                            "model.dataset", "model.checkpoint", "model.train",
+                                            "export"))
 
 BLOCKER = textwrap.dedent(
     """

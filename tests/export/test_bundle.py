@@ -3,21 +3,24 @@ service's pipeline runs gives the detections PyTorch gives."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import onnx
 import pytest
 import torch
 
-from yolo3d.export.bundle import export_bundle
-from yolo3d.model import kitti
-from yolo3d.model.coding import make_anchors
-from yolo3d.model.config import Config
-from yolo3d.model.train import load_checkpoint, model_from_checkpoint, predict_points
-from yolo3d.server.bundle import load_bundle, sha256
-from yolo3d.server.pipeline import Pipeline
 from tests.conftest import REPO, SAMPLE_IDS
 from yolo3d.cli import main
+from yolo3d.export.bundle import export_bundle
+from yolo3d.model import kitti
+from yolo3d.model.checkpoint import load_checkpoint, model_from_checkpoint
+from yolo3d.model.coding import make_anchors
+from yolo3d.model.config import Config
+from yolo3d.model.train import predict_points
+from yolo3d.server.bundle import load_bundle, sha256
+from yolo3d.server.pipeline import Pipeline
 
 CHECKPOINT = REPO / "checkpoints" / "fast_synth_1h.pt"
 
@@ -141,3 +144,17 @@ def test_export_command(tmp_path, capsys):
     assert not (tmp_path / "c").exists()
     assert main(["export", "--checkpoint", str(tmp_path / "missing.pt"), "--out",
                  str(tmp_path / "d")]) == 2
+
+
+def test_export_reads_the_checkpoint_without_the_training_loop(tmp_path):
+    """export needs a checkpoint's network and config, not training: it must not load
+    yolo3d.model.train (and what that drags in: the dataset, the loss, the evaluation)."""
+    code = ("import sys; from pathlib import Path; from yolo3d.export.bundle import export_bundle; "
+            f"export_bundle(Path({str(CHECKPOINT)!r}), Path({str(tmp_path / 'b')!r}), "
+            "precisions=('fp32',)); print(sorted(m for m in sys.modules if m in "
+            "('yolo3d.model.train', 'yolo3d.model.dataset', 'yolo3d.model.loss')))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "[]"
+    assert (tmp_path / "b" / "model.json").is_file()
