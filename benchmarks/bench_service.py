@@ -36,9 +36,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import load_average  # noqa: E402
+from tests.serving import serve_process  # noqa: E402
 from yolo3d.model import kitti  # noqa: E402
 from yolo3d.server.pipeline import STAGES, Pipeline  # noqa: E402
-from tests.serving import serve_process  # noqa: E402
 
 SAMPLES = REPO / "samples" / "kitti"
 SERVER_STAGES = ("parse", *STAGES)  # parse, voxelize, vfe, 3dnet, decode_nms

@@ -48,9 +48,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import load_average  # noqa: E402
+from tests.serving import serve_process  # noqa: E402
 from yolo3d.model import kitti  # noqa: E402
 from yolo3d.server.pipeline import Pipeline  # noqa: E402
-from tests.serving import serve_process  # noqa: E402
 
 SAMPLES = REPO / "samples" / "kitti"
 FRAMES = ("000000", "000001", "000002")

@@ -11,10 +11,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from yolo3d.client.command import CLASS_COLOURS, add_parser, bev_corners, render_bev
-from yolo3d.client.models import Detection
 from tests.conftest import REPO
 from tests.serving import free_port
+from yolo3d.client.command import CLASS_COLOURS, add_parser, bev_corners, render_bev
+from yolo3d.client.models import Detection
 
 FRAMES = ("000000", "000001", "000002")
 

@@ -18,6 +18,7 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 import pytest
 
+from tests.serving import free_port, serve
 from yolo3d.client import (
     AsyncYolo3DClient,
     DetectResponse,
@@ -27,7 +28,6 @@ from yolo3d.client import (
     Yolo3DHTTPError,
 )
 from yolo3d.client.sdk import calib_text, points_payload, retry_after_seconds, retry_delay
-from tests.serving import free_port, serve
 
 FRAMES = ("000000", "000001", "000002")
 

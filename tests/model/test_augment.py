@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.conftest import SAMPLE_IDS
 from yolo3d.model import augment as aug
 from yolo3d.model import geometry as g
 from yolo3d.model import kitti
-from tests.conftest import SAMPLE_IDS
 
 
 def _real(root, fid):

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from yolo3d.model import kitti
 from tests.conftest import SAMPLE_IDS
+from yolo3d.model import kitti
 
 
 def test_read_velodyne_real_frames(kitti_root):

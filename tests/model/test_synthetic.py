@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from yolo3d.model import geometry, kitti, lidar_sim, synthetic
 from yolo3d import cli
+from yolo3d.model import geometry, kitti, lidar_sim, synthetic
 
 SEED = 7
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.conftest import SAMPLE_IDS
 from yolo3d.model import voxelize as vz
 from yolo3d.model.config import Config, get_config
 from yolo3d.model.kitti import FramePaths, read_velodyne
 from yolo3d.model.voxelize import Voxels, point_features, voxelize
-from tests.conftest import SAMPLE_IDS
 
 
 def small(**changes) -> Config:

@@ -42,11 +42,11 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.conftest import KITTI_SAMPLES, REPO, SAMPLE_IDS
+from tests.serving import free_port, read_answer, serve_process
 from yolo3d.model import kitti
 from yolo3d.server.bundle import DEFAULT_BUNDLE, sha256
 from yolo3d.server.pipeline import Pipeline
-from tests.conftest import KITTI_SAMPLES, REPO, SAMPLE_IDS
-from tests.serving import free_port, read_answer, serve_process
 
 KEY = "fault-key"
 AUTH = {"authorization": f"Bearer {KEY}"}

@@ -31,13 +31,13 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.conftest import REPO, SAMPLE_IDS
+from tests.serving import free_port, read_answer, serve, wait_ready
 from yolo3d.model import geometry, kitti
 from yolo3d.model.config import Config
 from yolo3d.server.bundle import DEFAULT_BUNDLE, sha256
 from yolo3d.server.pipeline import Pipeline, PipelineResult
 from yolo3d.server.settings import Settings
-from tests.conftest import REPO, SAMPLE_IDS
-from tests.serving import free_port, read_answer, serve, wait_ready
 
 OCTET = {"content-type": "application/octet-stream"}
 KEY = "secret"

@@ -4,12 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.conftest import SAMPLE_IDS
+from yolo3d.cli import main
 from yolo3d.model import kitti
 from yolo3d.model.results import detections_to_labels
 from yolo3d.server.bundle import load_bundle
 from yolo3d.server.pipeline import Pipeline, RuntimeUnavailable, resolve_runtime, runtime_candidates
-from tests.conftest import SAMPLE_IDS
-from yolo3d.cli import main
 
 CPU, OV, CUDA = "CPUExecutionProvider", "OpenVINOExecutionProvider", "CUDAExecutionProvider"
 
