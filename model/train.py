@@ -229,10 +229,58 @@ def _plot_losses(steps_csv: Path, out: Path) -> None:
     plt.close(fig)
 
 
-def train(config: Config, opts: RunOptions) -> dict:
-    """Train (or resume) a run; returns the last epoch's summary."""
-    from tqdm import tqdm
+@dataclass
+class _Run:
+    """Everything one invocation of `train` works with; step, best, history and plotted_at
+    change as it goes."""
 
+    config: Config
+    opts: RunOptions
+    out: Path
+    device: torch.device
+    rank: int
+    world: int
+    model: nn.Module
+    net: nn.Module  # the model, or its DistributedDataParallel wrapper
+    optimizer: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler
+    amp_dtype: torch.dtype | None
+    dataset: KittiDataset
+    anchors: np.ndarray
+    val_root: Path
+    val_ids: list[str]
+    steps_per_epoch: int
+    total_steps: int
+    start_epoch: int
+    last_epoch: int  # of this invocation (--stop-after-epochs may end it early)
+    step: int
+    best: float
+    history: list[dict]
+    plotted_at: float = -math.inf
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def train(config: Config, opts: RunOptions) -> dict:
+    """Train (or resume) a run; returns the last epoch's summary. Each epoch: train on every
+    batch, then (rank 0) validate when due and save."""
+    run = _start(config, opts)
+    summary: dict = {}
+    for epoch in range(run.start_epoch, run.last_epoch):
+        summary = _train_epoch(run, epoch)
+        if run.is_main:
+            _validate(run, epoch, summary)
+            _save(run, epoch, summary)
+    if run.world > 1:
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+    return summary
+
+
+def _start(config: Config, opts: RunOptions) -> _Run:
+    """Devices and ranks, the resumed state if asked, the data, the model and its optimiser."""
     rank, world, local_rank = _distributed()
     device = resolve_device(opts.device, local_rank)
     if world > 1:
@@ -267,7 +315,7 @@ def train(config: Config, opts: RunOptions) -> dict:
     amp_dtype = forward_dtype(config.train.precision, device)
     if amp_dtype == torch.bfloat16 and not cpu_has_native_bf16() and is_main:
         warnings.warn("precision mixed: this CPU has no native bfloat16 (AVX512-BF16 or AMX), "
-                      "so it is emulated and slower than fp32", stacklevel=2)
+                      "so it is emulated and slower than fp32", stacklevel=3)
     if (config.train.precision == "auto" and device.type == "cpu" and is_main and opts.progress
             and cpu_has_native_bf16()):
         print("yolo3d train: fp32 on this CPU, which runs bfloat16 natively: --precision mixed "
@@ -284,87 +332,103 @@ def train(config: Config, opts: RunOptions) -> dict:
     steps_per_epoch = math.ceil(per_rank / config.train.batch_size)
     if opts.steps_per_epoch:
         steps_per_epoch = min(steps_per_epoch, opts.steps_per_epoch)
-    total_steps = steps_per_epoch * config.train.epochs
-    anchors = make_anchors(config)
     if is_main:
         (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
-
-    summary: dict = {}
-    plotted_at = -math.inf
     last_epoch = config.train.epochs
     if opts.stop_after is not None:
         last_epoch = min(last_epoch, start_epoch + opts.stop_after)
-    for epoch in range(start_epoch, last_epoch):
-        dataset.set_epoch(epoch)
-        if world > 1:
-            sampler = torch.utils.data.distributed.DistributedSampler(dataset, world, rank,
-                                                                      shuffle=True, seed=config.seed)
-            sampler.set_epoch(epoch)
-        else:
-            sampler = torch.utils.data.RandomSampler(
-                dataset, generator=torch.Generator().manual_seed(config.seed * 100003 + epoch))
-        loader = torch.utils.data.DataLoader(
-            dataset, batch_size=config.train.batch_size, sampler=sampler, collate_fn=collate,
-            num_workers=config.train.workers, persistent_workers=False,
-            pin_memory=device.type == "cuda")
-        net.train()
-        sums = {k: 0.0 for k in LOSS_TERMS}
-        n_steps = 0
-        t0 = time.time()
-        bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch + 1}/{config.train.epochs}",
-                   disable=not (opts.progress and is_main), dynamic_ncols=True)
-        for i, batch in enumerate(bar):
-            if i >= steps_per_epoch:
-                break
-            lr = lr_at(step, total_steps, config)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            values = train_step(net, optimizer, scaler, batch, anchors, config, device, amp_dtype)
-            for k in LOSS_TERMS:
-                sums[k] += values[k]
-            n_steps += 1
-            step += 1
-            if is_main:
-                _append_csv(out / "steps.csv", {"epoch": epoch + 1, "step": step, "lr": lr, **values})
-                bar.set_postfix({k: f"{values[k]:.3f}" for k in ("total", "coord", "obj", "noobj", "cls")})
-        bar.close()
+    return _Run(config=config, opts=opts, out=out, device=device, rank=rank, world=world,
+                model=model, net=net, optimizer=optimizer, scaler=scaler, amp_dtype=amp_dtype,
+                dataset=dataset, anchors=make_anchors(config), val_root=val_root,
+                val_ids=val_ids, steps_per_epoch=steps_per_epoch,
+                total_steps=steps_per_epoch * config.train.epochs, start_epoch=start_epoch,
+                last_epoch=last_epoch, step=step, best=best, history=history)
 
-        row = {"epoch": epoch + 1, "step": step, "lr": lr_at(step, total_steps, config),
-               "seconds": round(time.time() - t0, 1),
-               "precision": dtype_name(amp_dtype),
-               **{k: sums[k] / max(1, n_steps) for k in LOSS_TERMS}}
-        if device.type == "cuda":  # what the next run's batch size can be chosen from
-            row["gpu_max_mem_gb"] = round(torch.cuda.max_memory_allocated(device) / 1e9, 2)
-        if world > 1:
-            sums_all = [None] * world
-            torch.distributed.all_gather_object(sums_all, _param_checksum(model))
-            row["rank_checksums"] = json.dumps(sums_all)
-        if is_main:
-            validate_now = val_ids and ((epoch + 1) % config.train.val_every == 0
-                                        or epoch + 1 == config.train.epochs)
-            if validate_now:
-                gts, dts = predict_frames(model, val_root, val_ids, config, device,
-                                          config.eval_score_threshold, progress=opts.progress)
-                row.update(validation_aps(gts, dts, config))
-            history.append(row)
-            _append_csv(out / "metrics.csv", row)
-            score = row.get("3d_R40_moderate", -1.0)
-            save_checkpoint(out / "last.pt", model, optimizer, scaler, config, epoch + 1, step,
-                            max(best, score), history, str(opts.data))
-            if validate_now and score > best:
-                best = score
-                save_checkpoint(out / "best.pt", model, optimizer, scaler, config, epoch + 1, step,
-                                best, history, str(opts.data))
-            if epoch + 1 == last_epoch or time.monotonic() - plotted_at >= PLOT_EVERY_S:
-                _plot_losses(out / "steps.csv", out / "loss.png")
-                plotted_at = time.monotonic()
-            if opts.progress:
-                print(format_epoch(row), flush=True)
-        summary = row
-    if world > 1:
-        torch.distributed.barrier()
-        torch.distributed.destroy_process_group()
-    return summary
+
+def _train_epoch(run: _Run, epoch: int) -> dict:
+    """One pass over the training frames (this rank's share) -> the epoch's row: mean loss
+    terms, learning rate, seconds, precision (and the ranks' weight checksums)."""
+    from tqdm import tqdm
+
+    config, device = run.config, run.device
+    run.dataset.set_epoch(epoch)
+    if run.world > 1:
+        sampler = torch.utils.data.distributed.DistributedSampler(
+            run.dataset, run.world, run.rank, shuffle=True, seed=config.seed)
+        sampler.set_epoch(epoch)
+    else:
+        sampler = torch.utils.data.RandomSampler(
+            run.dataset, generator=torch.Generator().manual_seed(config.seed * 100003 + epoch))
+    loader = torch.utils.data.DataLoader(
+        run.dataset, batch_size=config.train.batch_size, sampler=sampler, collate_fn=collate,
+        num_workers=config.train.workers, persistent_workers=False,
+        pin_memory=device.type == "cuda")
+    run.net.train()
+    sums = {k: 0.0 for k in LOSS_TERMS}
+    n_steps = 0
+    t0 = time.time()
+    bar = tqdm(loader, total=run.steps_per_epoch, desc=f"epoch {epoch + 1}/{config.train.epochs}",
+               disable=not (run.opts.progress and run.is_main), dynamic_ncols=True)
+    for i, batch in enumerate(bar):
+        if i >= run.steps_per_epoch:
+            break
+        lr = lr_at(run.step, run.total_steps, config)
+        for group in run.optimizer.param_groups:
+            group["lr"] = lr
+        values = train_step(run.net, run.optimizer, run.scaler, batch, run.anchors, config,
+                            device, run.amp_dtype)
+        for k in LOSS_TERMS:
+            sums[k] += values[k]
+        n_steps += 1
+        run.step += 1
+        if run.is_main:
+            _append_csv(run.out / "steps.csv", {"epoch": epoch + 1, "step": run.step, "lr": lr,
+                                                **values})
+            bar.set_postfix({k: f"{values[k]:.3f}" for k in ("total", "coord", "obj", "noobj", "cls")})
+    bar.close()
+
+    row = {"epoch": epoch + 1, "step": run.step, "lr": lr_at(run.step, run.total_steps, config),
+           "seconds": round(time.time() - t0, 1),
+           "precision": dtype_name(run.amp_dtype),
+           **{k: sums[k] / max(1, n_steps) for k in LOSS_TERMS}}
+    if device.type == "cuda":  # what the next run's batch size can be chosen from
+        row["gpu_max_mem_gb"] = round(torch.cuda.max_memory_allocated(device) / 1e9, 2)
+    if run.world > 1:
+        sums_all = [None] * run.world
+        torch.distributed.all_gather_object(sums_all, _param_checksum(run.model))
+        row["rank_checksums"] = json.dumps(sums_all)
+    return row
+
+
+def _validate(run: _Run, epoch: int, row: dict) -> None:
+    """Every val_every epochs and after the last: Car AP_BEV / AP_3D on the val frames, into
+    the row."""
+    config = run.config
+    if run.val_ids and ((epoch + 1) % config.train.val_every == 0
+                        or epoch + 1 == config.train.epochs):
+        gts, dts = predict_frames(run.model, run.val_root, run.val_ids, config, run.device,
+                                  config.eval_score_threshold, progress=run.opts.progress)
+        row.update(validation_aps(gts, dts, config))
+
+
+def _save(run: _Run, epoch: int, row: dict) -> None:
+    """The row into metrics.csv and the history; last.pt, and best.pt when the validated
+    AP_3D improved; the loss curve when due; the epoch's line."""
+    run.history.append(row)
+    _append_csv(run.out / "metrics.csv", row)
+    validated = "3d_R40_moderate" in row
+    score = row.get("3d_R40_moderate", -1.0)
+    args = (run.model, run.optimizer, run.scaler, run.config, epoch + 1, run.step)
+    save_checkpoint(run.out / "last.pt", *args, max(run.best, score), run.history,
+                    str(run.opts.data))
+    if validated and score > run.best:
+        run.best = score
+        save_checkpoint(run.out / "best.pt", *args, run.best, run.history, str(run.opts.data))
+    if epoch + 1 == run.last_epoch or time.monotonic() - run.plotted_at >= PLOT_EVERY_S:
+        _plot_losses(run.out / "steps.csv", run.out / "loss.png")
+        run.plotted_at = time.monotonic()
+    if run.opts.progress:
+        print(format_epoch(row), flush=True)
 
 
 def format_epoch(row: dict) -> str:
