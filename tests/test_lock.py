@@ -60,9 +60,9 @@ def test_the_lock_pins_every_package_the_test_environment_needs():
 
 def test_the_test_tools_are_pinned_exactly_and_agree_with_the_lock():
     lock = locked()
-    dev = [Requirement(r) for r in metadata.requires("yolo3d") or []
-           if Requirement(r).marker and Requirement(r).marker.evaluate({"extra": "dev"})
-           and not Requirement(r).marker.evaluate({"extra": ""})]
+    reqs = [Requirement(r) for r in metadata.requires("yolo3d") or []]
+    dev = [r for r in reqs if r.marker and r.marker.evaluate({"extra": "dev"})
+           and not r.marker.evaluate({"extra": ""})]
     names = {canonicalize_name(r.name) for r in dev}
     assert {"pytest", "hypothesis", "schemathesis", "shapely"} <= names
     for r in dev:
