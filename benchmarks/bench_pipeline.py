@@ -37,7 +37,7 @@ def export_temporary(checkpoint: str | None, preset: str, folder: Path) -> Path:
     from yolo3d.model.checkpoint import save_checkpoint
     from yolo3d.model.config import get_config
     from yolo3d.model.networks import Yolo3D
-    from yolo3d.model.train import grad_scaler
+    from yolo3d.model.train.loop import grad_scaler
 
     if checkpoint is None:
         config = get_config(preset)

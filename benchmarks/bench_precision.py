@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from yolo3d.model.evaluation import evaluate_labels
+from yolo3d.model.eval.evaluation import evaluate_labels
 from yolo3d.model.results import predict_split, split_frame_ids
 from yolo3d.server.pipeline import Pipeline
 

@@ -4,7 +4,7 @@
         [--batch-size 4] [--threads 2]
 
 It collates a few training batches of DIR once (augmentation on, as in training), then runs
-`model.train.train_step` (forward under autocast or not, ignore mask, loss, backward, clipping,
+`model.train.loop.train_step` (forward under autocast or not, ignore mask, loss, backward, clipping,
 AdamW) for fp32 and mixed in turn, round after round, from the same initial weights: each
 precision gets its own copy of the model and optimiser. The table gives the median seconds per
 step and the ratio, measured in the same run. Data loading is left out: in a real epoch the
@@ -27,10 +27,10 @@ sys.path.insert(0, str(REPO))
 from benchmarks.common import cpu_name, load_average  # noqa: E402
 from yolo3d.model.coding import make_anchors  # noqa: E402
 from yolo3d.model.config import get_config  # noqa: E402
-from yolo3d.model.dataset import KittiDataset, collate  # noqa: E402
+from yolo3d.model.train.dataset import KittiDataset, collate  # noqa: E402
 from yolo3d.model.networks import Yolo3D  # noqa: E402
 from yolo3d.model.results import split_frame_ids  # noqa: E402
-from yolo3d.model.train import (cpu_has_native_bf16, dtype_name, forward_dtype, grad_scaler,  # noqa: E402
+from yolo3d.model.train.loop import (cpu_has_native_bf16, dtype_name, forward_dtype, grad_scaler,  # noqa: E402
                          resolve_device, train_step)
 
 

@@ -3,7 +3,7 @@
 A checkpoint is a dict of tensors and plain Python values (format, config, model and optimiser
 state, gradient-scaler state, epoch, step, best score, the metrics history, the data root, the
 torch version), so it loads with `torch.load(..., weights_only=True)`: a checkpoint file cannot
-run code. Training writes them (yolo3d.model.train); export and prediction only read them, and
+run code. Training writes them (yolo3d.model.train.loop); export and prediction only read them, and
 import this module rather than the training loop.
 """
 from __future__ import annotations

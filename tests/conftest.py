@@ -3,6 +3,7 @@ larger real set (92 frames, ../shared/kitti_real) that is too large to ship."""
 from __future__ import annotations
 
 import os
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,21 @@ SAMPLE_IDS = ("000000", "000001", "000002")
 # Not in the repository (about 170 MB); YOLO3D_KITTI_REAL points elsewhere.
 KITTI_REAL = Path(os.environ.get("YOLO3D_KITTI_REAL", REPO.parent / "shared" / "kitti_real"))
 
+
+
+def package_folders() -> dict[str, str]:
+    """Each package pyproject.toml installs -> its folder in the repository, through the
+    package-dir mapping (yolo3d.model.eval is model/eval)."""
+    setuptools = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    mapped = setuptools.get("package-dir", {})
+    folders = {}
+    for package in setuptools["packages"]:
+        prefix = max((m for m in mapped if package == m or package.startswith(m + ".")),
+                     key=len, default=None)
+        rest = package[len(prefix):] if prefix else "." + package
+        folders[package] = (mapped[prefix] if prefix else "") + rest.replace(".", "/")
+        folders[package] = folders[package].lstrip("/")
+    return folders
 
 @pytest.fixture(scope="session")
 def kitti_root() -> Path:

@@ -37,7 +37,7 @@ from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 from packaging.version import Version
 
-from tests.conftest import REPO
+from tests.conftest import REPO, package_folders
 
 DOCKERFILE = REPO / "Dockerfile"
 DOCKERIGNORE = REPO / ".dockerignore"
@@ -376,12 +376,11 @@ def test_source_stage_holds_the_whole_project():
         assert not options
         for src in sources:
             dests.add(os.path.normpath(src))
-    # Each package's folder: its package-dir mapping (yolo3d.model is model/), else its path.
-    folders = PYPROJECT["tool"]["setuptools"].get("package-dir", {})
-    packages = [folders.get(p, p.replace(".", "/")) for p in
-                PYPROJECT["tool"]["setuptools"]["packages"]]
-    need = {"pyproject.toml", PYPROJECT["project"]["readme"], *packages}
+    need = {"pyproject.toml", PYPROJECT["project"]["readme"]}
     assert need <= dests, f"the source stage lacks {sorted(need - dests)}"
+    # Each package's folder (yolo3d.model.eval is model/eval/) lies in a copied folder.
+    lacking = [f for f in package_folders().values() if not any(f == d or f.startswith(d + "/") for d in dests)]
+    assert not lacking, f"the source stage lacks {lacking}"
 
 
 def test_dockerignore_keeps_the_context_small_and_the_copies_whole():

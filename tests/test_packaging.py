@@ -8,7 +8,7 @@ from __future__ import annotations
 import re
 import subprocess
 
-from tests.conftest import REPO
+from tests.conftest import REPO, package_folders
 
 BARE = re.compile(r"^\s*(?:from|import)\s+(model|export|server|client)\b", re.MULTILINE)
 
@@ -32,3 +32,14 @@ def test_the_version_is_written_once_and_read_from_the_installed_metadata():
     assert yolo3d.__version__ == version
     sources = [REPO / "yolo3d" / "__init__.py", REPO / "export" / "bundle.py"]
     assert not any(f'"{version}"' in f.read_text() for f in sources)
+
+
+def test_every_source_folder_is_an_installed_package():
+    """A folder of modules left out of pyproject.toml's list would be missing from the wheel
+    (and the Docker image) while the editable install still finds it."""
+    folders = set(package_folders().values())
+    on_disk = {init.parent.relative_to(REPO).as_posix()
+               for root in ("yolo3d", "model", "export", "server", "client")
+               for init in (REPO / root).rglob("__init__.py")}
+    assert len(on_disk) >= 8
+    assert on_disk == folders, (sorted(on_disk - folders), sorted(folders - on_disk))

@@ -9,8 +9,7 @@ from tests.conftest import REPO
 
 # Modules that are torch's side of the project (networks, training, export) and may import it.
 # Everything else under these packages is checked.
-TORCH_SIDE = tuple(f"yolo3d.{m}" for m in ("model.networks", "model.targets", "model.loss",
-                                            "model.dataset", "model.checkpoint", "model.train",
+TORCH_SIDE = tuple(f"yolo3d.{m}" for m in ("model.networks", "model.checkpoint", "model.train",
                                             "export"))
 
 BLOCKER = textwrap.dedent(
@@ -60,7 +59,8 @@ def test_core_server_client_import_without_torch():
     )
     assert r.returncode == 0, r.stderr
     checked = r.stdout.split()
-    for must in ("model.config", "model.kitti", "model.geometry", "model.pictures", "server",
+    for must in ("model.config", "model.kitti", "model.geometry", "model.pictures",
+                 "model.eval.evaluation", "server",
                  "server.app", "client", "client.sdk", "cli"):
         assert "yolo3d." + must in checked
 

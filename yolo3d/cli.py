@@ -32,7 +32,7 @@ def _show(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     import json
 
-    from yolo3d.model.evaluation import evaluate, format_table, plot_pr_curves
+    from yolo3d.model.eval.evaluation import evaluate, format_table, plot_pr_curves
 
     result = evaluate(Path(args.gt), Path(args.pred),
                       split_file=Path(args.split) if args.split else None,
@@ -85,7 +85,7 @@ def _train_config(args: argparse.Namespace):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from yolo3d.model.train import RunOptions, train
+    from yolo3d.model.train.loop import RunOptions, train
 
     config, overrides = _train_config(args)
     opts = RunOptions(data=Path(args.data), out=Path(args.out), resume=args.resume,
@@ -103,7 +103,7 @@ def _predict(args: argparse.Namespace) -> int:
 
     ids = split_frame_ids(Path(args.data), args.split)
     if args.checkpoint:  # the PyTorch model, as training validates it
-        from yolo3d.model.train import predict_to_dir
+        from yolo3d.model.train.loop import predict_to_dir
 
         n = predict_to_dir(Path(args.checkpoint), Path(args.data), args.split, Path(args.out),
                            score_threshold=args.score_threshold, device=args.device)

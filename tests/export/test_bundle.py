@@ -18,7 +18,7 @@ from yolo3d.model import kitti
 from yolo3d.model.checkpoint import load_checkpoint, model_from_checkpoint
 from yolo3d.model.coding import make_anchors
 from yolo3d.model.config import Config
-from yolo3d.model.train import predict_points
+from yolo3d.model.train.loop import predict_points
 from yolo3d.server.bundle import load_bundle, sha256
 from yolo3d.server.pipeline import Pipeline
 
@@ -98,7 +98,7 @@ def test_served_pipeline_gives_pytorchs_detections(bundle_dir, clouds):
 
 
 def test_head_parity(bundle_dir, clouds):
-    from yolo3d.model.dataset import with_batch_index
+    from yolo3d.model.train.dataset import with_batch_index
     from yolo3d.model.voxelize import voxelize
 
     model, config, _ = model_from_checkpoint(CHECKPOINT)
@@ -148,11 +148,11 @@ def test_export_command(tmp_path, capsys):
 
 def test_export_reads_the_checkpoint_without_the_training_loop(tmp_path):
     """export needs a checkpoint's network and config, not training: it must not load
-    yolo3d.model.train (and what that drags in: the dataset, the loss, the evaluation)."""
+    yolo3d.model.train.loop (and what that drags in: the dataset, the loss, the evaluation)."""
     code = ("import sys; from pathlib import Path; from yolo3d.export.bundle import export_bundle; "
             f"export_bundle(Path({str(CHECKPOINT)!r}), Path({str(tmp_path / 'b')!r}), "
             "precisions=('fp32',)); print(sorted(m for m in sys.modules if m in "
-            "('yolo3d.model.train', 'yolo3d.model.dataset', 'yolo3d.model.loss')))")
+            "('yolo3d.model.train.loop', 'yolo3d.model.train.dataset', 'yolo3d.model.train.loss')))")
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -11,7 +11,7 @@ from tests.conftest import SAMPLE_IDS
 from yolo3d.export.onnx_export import OPSET, export_graphs
 from yolo3d.model import kitti
 from yolo3d.model.config import get_config
-from yolo3d.model.dataset import with_batch_index
+from yolo3d.model.train.dataset import with_batch_index
 from yolo3d.model.networks import Yolo3D
 from yolo3d.model.voxelize import voxelize
 

@@ -31,13 +31,13 @@ from torch import nn
 from yolo3d.model.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from yolo3d.model.coding import decode_candidates, decode_head, make_anchors
 from yolo3d.model.config import Config
-from yolo3d.model.dataset import KittiDataset, collate, with_batch_index
-from yolo3d.model.evaluation import evaluate_labels
-from yolo3d.model.loss import yolo_loss
+from yolo3d.model.train.dataset import KittiDataset, collate, with_batch_index
+from yolo3d.model.eval.evaluation import evaluate_labels
+from yolo3d.model.train.loss import yolo_loss
 from yolo3d.model.networks import Yolo3D
 from yolo3d.model.nms import select_detections
 from yolo3d.model.results import predict_split, split_frame_ids, write_results
-from yolo3d.model.targets import ignore_mask
+from yolo3d.model.train.targets import ignore_mask
 from yolo3d.model.voxelize import voxelize
 
 LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "total")

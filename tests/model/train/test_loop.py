@@ -16,12 +16,12 @@ import torch
 
 from tests.conftest import REPO
 from yolo3d.model import kitti
-from yolo3d.model import train as train_module
+from yolo3d.model.train.loop import loop as train_module
 from yolo3d.model.checkpoint import load_checkpoint, model_from_checkpoint
 from yolo3d.model.config import get_config
-from yolo3d.model.dataset import KittiDataset, collate, load_frame
+from yolo3d.model.train.dataset import KittiDataset, collate, load_frame
 from yolo3d.model.synthetic import generate_dataset
-from yolo3d.model.train import RunOptions, cpu_has_native_bf16, forward_dtype, lr_at, train
+from yolo3d.model.train.loop import RunOptions, cpu_has_native_bf16, forward_dtype, lr_at, train
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import pytest
 from shapely.geometry import Polygon
 
 from yolo3d.model import geometry
-from yolo3d.model.evaluation import (CLASSES, DIFFICULTIES, METRICS, MIN_OVERLAP, SETS, EvalResult,
+from yolo3d.model.eval.evaluation import (CLASSES, DIFFICULTIES, METRICS, MIN_OVERLAP, SETS, EvalResult,
                               evaluate, evaluate_labels, format_table, plot_pr_curves)
 from yolo3d.model.kitti import Labels, format_labels, parse_labels, read_labels
 

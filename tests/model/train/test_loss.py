@@ -7,8 +7,8 @@ import torch
 
 from yolo3d.model import coding
 from yolo3d.model.config import get_config
-from yolo3d.model.loss import split_head, yolo_loss
-from yolo3d.model.targets import assign_targets
+from yolo3d.model.train.loss import split_head, yolo_loss
+from yolo3d.model.train.targets import assign_targets
 
 CFG = get_config("fast")
 ANCHORS = coding.make_anchors(CFG)

@@ -6,7 +6,7 @@ import pytest
 
 from yolo3d.model import coding
 from yolo3d.model.config import get_config
-from yolo3d.model.targets import assign_targets, ignore_mask
+from yolo3d.model.train.targets import assign_targets, ignore_mask
 
 CFG = get_config("fast")  # 1.6 m output cells, anchors: Car 0/90, Pedestrian 0/90, Cyclist 0/90
 ANCHORS = coding.make_anchors(CFG)

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from yolo3d.model import geometry, kitti
-from yolo3d.model.augment import augment
+from yolo3d.model.train.augment import augment
 from yolo3d.model.coding import make_anchors
 from yolo3d.model.config import Config
-from yolo3d.model.targets import assign_targets
+from yolo3d.model.train.targets import assign_targets
 from yolo3d.model.voxelize import voxelize
 
 NEIGHBOURS = {"Van": "Car", "Person_sitting": "Pedestrian"}

@@ -1,0 +1,1 @@
+"""The KITTI object evaluation (devkit rules) and its report."""

@@ -1,0 +1,1 @@
+"""Training: augmentation, the data set, targets, the loss and the loop (torch)."""
