@@ -20,7 +20,8 @@ import numpy as np
 
 from pathlib import Path
 
-from yolo3d.model.eval.evaluation import CLASSES, evaluate_labels, format_table, plot_pr_curves
+from yolo3d.model.eval.evaluation import CLASSES, evaluate_labels
+from yolo3d.model.eval.report import format_table, plot_pr_curves
 from yolo3d.model.geometry import camera_box_corners
 from yolo3d.model.kitti import Labels
 

@@ -17,8 +17,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from yolo3d.model.eval.evaluation import (DIFFICULTIES, METRICS, MIN_OVERLAP, SETS, evaluate_labels,  # noqa: E402
-                              plot_pr_curves)
+from yolo3d.model.eval.evaluation import DIFFICULTIES, METRICS, MIN_OVERLAP, SETS, evaluate_labels  # noqa: E402
+from yolo3d.model.eval.report import plot_pr_curves  # noqa: E402
 from yolo3d.model.results import predict_split, split_frame_ids  # noqa: E402
 from yolo3d.server.pipeline import Pipeline  # noqa: E402
 

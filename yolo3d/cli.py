@@ -32,7 +32,8 @@ def _show(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     import json
 
-    from yolo3d.model.eval.evaluation import evaluate, format_table, plot_pr_curves
+    from yolo3d.model.eval.evaluation import evaluate
+    from yolo3d.model.eval.report import format_table, plot_pr_curves
 
     result = evaluate(Path(args.gt), Path(args.pred),
                       split_file=Path(args.split) if args.split else None,

@@ -1,22 +1,13 @@
 """The KITTI object evaluation, rule for rule as the official devkit's `evaluate_object.cpp`
 (the 2019+ version: 2D / bird's-eye / 3D boxes and AOS, 41 recall samples, R11 and R40).
 
-NumPy only; matplotlib is imported inside `plot_pr_curves`. See docs/evaluation.md for the
-protocol as implemented, each devkit quirk it keeps, and the JSON layout.
-
-How the devkit's per-frame loops are batched here (the results are the same, not approximated):
-- Overlaps are computed once per class and metric, on the sparse (ground truth, detection)
-  pairs of the same frame; the rotated-polygon clipping only runs on pairs whose
-  circumscribed circles meet.
-- The greedy assignment (ground truths in file order, each taking its preferred free
-  detection) only interacts through detections that are candidates of two or more ground
-  truths. Ground truths without such a shared candidate are resolved all at once; the others
-  in rounds, one per rank within their frame. All score thresholds of the precision pass
-  (up to 41) are resolved together as rows of (T, pairs) arrays.
+NumPy only. See docs/evaluation.md for the protocol as implemented, each devkit quirk it
+keeps, and the JSON layout. The matching of detections to objects, batched over frames and
+score thresholds (the results are the same as the devkit's loops, not approximated), is in
+`matching`; the text table and the pictures in `report`.
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,8 +15,8 @@ from types import MappingProxyType
 
 import numpy as np
 
-from yolo3d.model.iou import (camera_boxes, camera_to_bev, intersection_over_first_2d_pairs,
-                       iou_2d_pairs, iou_3d_camera_from_bev, rect_intersection_area_pairs)
+from yolo3d.model.eval.matching import (BOX_METRICS, ObjectArrays, greedy_assignment, object_arrays,
+                                        overlapping_pairs)
 from yolo3d.model.kitti import Labels, read_image_set, read_labels
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
@@ -57,8 +48,6 @@ _NO_DETECTION = -10000.0
 _INVALID_3D = -1000.0
 # An alpha of exactly -10 anywhere in the results turns AOS off for the whole evaluation.
 _INVALID_ALPHA = -10.0
-
-_BOX_METRICS = ("bbox", "bev", "3d")
 
 
 # ---- result ------------------------------------------------------------------------------
@@ -117,7 +106,7 @@ class EvalResult:
         return {"ap": ap, "num_valid_gt": {c: dict(self.num_valid_gt[c]) for c in self.classes}}
 
 
-# ---- input checks and flattening ---------------------------------------------------------
+# ---- input checks ----------------------------------------------------------------------
 
 
 def _canonical_classes(classes) -> tuple[str, ...]:
@@ -136,174 +125,6 @@ def _canonical_classes(classes) -> tuple[str, ...]:
     if not out:
         raise ValueError("no classes to evaluate")
     return tuple(out)
-
-
-@dataclass
-class _Flat:
-    """The objects of all frames in one set of arrays, frame by frame in file order."""
-
-    frame: np.ndarray       # (N,) int frame index
-    type: np.ndarray        # (N,) str, lower case
-    truncated: np.ndarray   # (N,)
-    occluded: np.ndarray    # (N,) int
-    alpha: np.ndarray       # (N,)
-    bbox: np.ndarray        # (N, 4)
-    box3d: np.ndarray       # (N, 7) camera boxes x, y, z, h, w, l, ry
-    score: np.ndarray       # (N,)
-
-
-def _flatten(frames: list[Labels]) -> _Flat:
-    counts = np.array([len(f) for f in frames], dtype=np.int64)
-    all_ = Labels.concatenate(frames) if len(frames) else Labels()
-    types = np.array([str(t).lower() for t in all_.type], dtype=object)
-    return _Flat(
-        frame=np.repeat(np.arange(len(frames)), counts),
-        type=types,
-        truncated=np.asarray(all_.truncated, dtype=np.float64),
-        occluded=np.asarray(all_.occluded, dtype=np.int64),
-        alpha=np.asarray(all_.alpha, dtype=np.float64),
-        bbox=np.asarray(all_.bbox, dtype=np.float64).reshape(-1, 4),
-        box3d=camera_boxes(all_.location, all_.dimensions, all_.rotation_y),
-        score=np.asarray(all_.score, dtype=np.float64),
-    )
-
-
-# ---- pairs and overlaps ------------------------------------------------------------------
-
-
-def _frame_pairs(a_idx: np.ndarray, a_frame: np.ndarray, b_idx: np.ndarray,
-                 b_frame: np.ndarray, n_frames: int):
-    """All (a, b) of the same frame. a_idx (A,), b_idx (B,) ascending global indices with
-    their frames (A,), (B,) -> (pa, pb) (P,) each, sorted by a then b."""
-    b_count = np.bincount(b_frame, minlength=n_frames)
-    b_start = np.concatenate([[0], np.cumsum(b_count)[:-1]])
-    rep = b_count[a_frame]
-    total = int(rep.sum())
-    offset = np.arange(total) - np.repeat(np.cumsum(rep) - rep, rep)
-    pa = np.repeat(a_idx, rep)
-    pb = b_idx[np.repeat(b_start[a_frame], rep) + offset]
-    return pa, pb
-
-
-# Pairs per batch of frames while computing overlaps: bounds the memory (about 60 MB).
-_PAIR_CHUNK = 250_000
-
-
-def _overlapping_pairs(det: _Flat, other: _Flat, o_idx: np.ndarray, d_idx: np.ndarray,
-                       n_frames: int, criterion: str, min_overlap: float):
-    """The (other, detection) pairs of the same frame whose overlap exceeds min_overlap in
-    some box metric. o_idx, d_idx: ascending global indices of the candidates.
-    Returns (po (P,), pd (P,), {metric: (P,) overlaps}), sorted by other, then detection."""
-    o_frame, d_frame = other.frame[o_idx], det.frame[d_idx]
-    per_frame = (np.bincount(o_frame, minlength=n_frames)
-                 * np.bincount(d_frame, minlength=n_frames))
-    cum = np.cumsum(per_frame)
-    total = int(cum[-1]) if n_frames else 0
-    cuts = np.searchsorted(cum, np.arange(_PAIR_CHUNK, total, _PAIR_CHUNK)) + 1
-    edges = np.unique(np.concatenate([[0], np.minimum(cuts, n_frames), [n_frames]]))
-    parts = []
-    for f0, f1 in zip(edges[:-1], edges[1:]):
-        oa, ob = np.searchsorted(o_frame, [f0, f1])
-        da, db = np.searchsorted(d_frame, [f0, f1])
-        po, pd = _frame_pairs(o_idx[oa:ob], o_frame[oa:ob], d_idx[da:db], d_frame[da:db],
-                              n_frames)
-        ov = _pair_overlaps(det, other, pd, po, criterion)
-        keep = np.logical_or.reduce([v > min_overlap for v in ov.values()])
-        parts.append((po[keep], pd[keep], {m: v[keep] for m, v in ov.items()}))
-    if not parts:
-        empty = np.zeros(0, dtype=np.int64)
-        return empty, empty, {m: np.zeros(0) for m in _BOX_METRICS}
-    return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
-            {m: np.concatenate([p[2][m] for p in parts]) for m in _BOX_METRICS})
-
-
-def _pair_overlaps(det: _Flat, other: _Flat, pd: np.ndarray, po: np.ndarray,
-                   criterion: str) -> dict[str, np.ndarray]:
-    """Overlaps of detections pd with boxes po (P,) for the three box metrics.
-
-    criterion "union": IoU; "det": intersection over the detection's own area / volume (the
-    devkit's criterion for DontCare regions)."""
-    d2, o2 = det.bbox[pd], other.bbox[po]
-    d3, o3 = det.box3d[pd], other.box3d[po]
-    inter = rect_intersection_area_pairs(camera_to_bev(d3), camera_to_bev(o3))
-    if criterion == "union":
-        area_d = np.abs(d3[:, 4] * d3[:, 5])
-        area_o = np.abs(o3[:, 4] * o3[:, 5])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            bev = np.where(inter > 0, inter / (area_d + area_o - inter), 0.0)
-        return {"bbox": iou_2d_pairs(d2, o2), "bev": bev,
-                "3d": iou_3d_camera_from_bev(inter, d3, o3)}
-    # Over the detection's own extent.
-    area_d = np.abs(d3[:, 4] * d3[:, 5])
-    height = np.maximum(np.minimum(d3[:, 1], o3[:, 1])
-                        - np.maximum(d3[:, 1] - d3[:, 3], o3[:, 1] - o3[:, 3]), 0.0)
-    vol_d = d3[:, 3] * d3[:, 4] * d3[:, 5]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        bev = np.where(inter > 0, inter / area_d, 0.0)
-        v3 = np.where(inter * height > 0, inter * height / vol_d, 0.0)
-    return {"bbox": intersection_over_first_2d_pairs(d2, o2), "bev": bev, "3d": v3}
-
-
-# ---- greedy assignment -------------------------------------------------------------------
-
-
-def _greedy(pair_gt: np.ndarray, pair_det: np.ndarray, avail: np.ndarray,
-            gt_frame: np.ndarray):
-    """The devkit's greedy assignment, batched over frames and score thresholds.
-
-    pair_gt, pair_det (P,): candidate pairs sorted by ground truth (file order) and, within a
-    ground truth, by its preference (best first). avail (T, P) bool: the pair may be taken at
-    threshold t (apart from its detection being taken already). gt_frame: (N_gt,) frame of
-    every ground truth (global index).
-    Returns (gts (G,) the ground truths that have candidates, pick (T, G) the pair each takes
-    at each threshold, -1 for none)."""
-    n_t, n_p = avail.shape
-    if n_p == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros((n_t, 0), dtype=np.int64)
-    new_group = np.concatenate([[True], pair_gt[1:] != pair_gt[:-1]])
-    starts = np.flatnonzero(new_group)
-    group = np.cumsum(new_group) - 1
-    gts = pair_gt[starts]
-    _, det_inv, det_count = np.unique(pair_det, return_inverse=True, return_counts=True)
-    shared = det_count[det_inv] > 1
-    # A compact id for each detection that two or more ground truths compete for.
-    shared_ids = np.cumsum(det_count > 1) - 1
-    pair_shared = np.where(shared, shared_ids[det_inv], -1)
-    n_shared = int((det_count > 1).sum())
-
-    # Ground truths competing for a detection keep their file order within the frame: they
-    # go in rounds by rank; all others (and rank 0) go in the first round.
-    step = np.zeros(len(starts), dtype=np.int64)
-    conflicted = np.flatnonzero(np.logical_or.reduceat(shared, starts))
-    if conflicted.size:
-        fr = gt_frame[gts[conflicted]]
-        first = np.concatenate([[True], fr[1:] != fr[:-1]])
-        run_start = np.maximum.accumulate(np.where(first, np.arange(conflicted.size), 0))
-        step[conflicted] = np.arange(conflicted.size) - run_start
-    n_steps = int(step.max()) + 1
-    pair_step = step[group]
-    taken = np.zeros((n_t, n_shared), dtype=bool)
-    pick = np.full((n_t, len(starts)), -1, dtype=np.int64)
-    for s in range(n_steps):
-        sel = np.flatnonzero(pair_step == s) if n_steps > 1 else np.arange(n_p)
-        g_sel = group[sel]
-        sub_starts = np.flatnonzero(np.concatenate([[True], g_sel[1:] != g_sel[:-1]]))
-        av = avail[:, sel]
-        if s > 0:
-            sid = pair_shared[sel]
-            m = sid >= 0
-            av[:, m] &= ~taken[:, sid[m]]
-        pos = np.where(av, np.arange(sel.size), sel.size)
-        best = np.minimum.reduceat(pos, sub_starts, axis=1)  # (T, groups in this round)
-        found = best < sel.size
-        chosen = np.where(found, sel[np.minimum(best, sel.size - 1)], -1)
-        pick[:, g_sel[sub_starts]] = chosen
-        if s + 1 < n_steps:
-            tt, gg = np.nonzero(found)
-            sid = pair_shared[chosen[tt, gg]]
-            m = sid >= 0
-            taken[tt[m], sid[m]] = True
-    return gts, pick
 
 
 # ---- thresholds and AP -------------------------------------------------------------------
@@ -390,7 +211,7 @@ def _evaluate_one(cd: _ClassData, metric: str, thr: float, diff: int, with_aos: 
     c1 = score > _NO_DETECTION
     order = np.lexsort((pd[c1], -score[c1], pg[c1]))
     pg1, pd1 = pg[c1][order], pd[c1][order]
-    gts, pick = _greedy(pg1, pd1, np.ones((1, pg1.size), dtype=bool), cd.gt_frame)
+    gts, pick = greedy_assignment(pg1, pd1, np.ones((1, pg1.size), dtype=bool), cd.gt_frame)
     p = pick[0]
     got = p >= 0
     g, d = gts[got], pd1[p[got]]
@@ -411,7 +232,7 @@ def _evaluate_one(cd: _ClassData, metric: str, thr: float, diff: int, with_aos: 
     order = np.lexsort((pd, np.where(is_valid_det, -ov, 0.0), ~is_valid_det, pg))
     pg2, pd2 = pg[order], pd[order]
     avail = cd.det_score[pd2][None, :] >= thresholds[:, None]
-    gts, pick = _greedy(pg2, pd2, avail, cd.gt_frame)
+    gts, pick = greedy_assignment(pg2, pd2, avail, cd.gt_frame)
     got = pick >= 0
     d = pd2[np.where(got, pick, 0)]                      # (T, G)
     gt_valid = (ign_gt[gts] == 0)[None, :]
@@ -450,7 +271,7 @@ def _evaluate_one(cd: _ClassData, metric: str, thr: float, diff: int, with_aos: 
 # ---- the evaluation ----------------------------------------------------------------------
 
 
-def _eval_flags(det: _Flat, cls: str) -> dict[str, bool]:
+def _eval_flags(det: ObjectArrays, cls: str) -> dict[str, bool]:
     """The devkit evaluates a class in a metric only if at least one of its detections has
     valid fields for it."""
     m = det.type == cls.lower()
@@ -463,7 +284,7 @@ def _eval_flags(det: _Flat, cls: str) -> dict[str, bool]:
     }
 
 
-def _class_data(gt: _Flat, det: _Flat, cls: str, n_frames: int) -> _ClassData:
+def _class_data(gt: ObjectArrays, det: ObjectArrays, cls: str, n_frames: int) -> _ClassData:
     """cleanData for all difficulties, plus the candidate pairs and their overlaps."""
     name = cls.lower()
     neighbour = NEIGHBOUR[cls]
@@ -490,9 +311,9 @@ def _class_data(gt: _Flat, det: _Flat, cls: str, n_frames: int) -> _ClassData:
     min_overlap = min(min(MIN_OVERLAP[s][cls]) for s in SETS)
     g_idx = np.flatnonzero(valid_class >= 0)
     d_idx = np.flatnonzero(det_is_class | (det_height < max(MIN_HEIGHT)))
-    pg, pd, overlap = _overlapping_pairs(det, gt, g_idx, d_idx, n_frames, "union", min_overlap)
+    pg, pd, overlap = overlapping_pairs(det, gt, g_idx, d_idx, n_frames, "union", min_overlap)
     dc_idx = np.flatnonzero(gt.type == "dontcare")
-    _, pdd, dc_overlap = _overlapping_pairs(det, gt, dc_idx, np.flatnonzero(det_is_class),
+    _, pdd, dc_overlap = overlapping_pairs(det, gt, dc_idx, np.flatnonzero(det_is_class),
                                             n_frames, "det", min_overlap)
     return _ClassData(gt_frame=gt.frame, gt_alpha=gt.alpha, ign_gt=ign_gt, ign_det=ign_det,
                       det_score=det.score, det_alpha=det.alpha, pg=pg, pd=pd, overlap=overlap,
@@ -516,7 +337,7 @@ def evaluate_labels(gt: list[Labels], dt: list[Labels],
             raise ValueError(f"detections of frame {i} lack a score (result files need 16 "
                              f"fields per line)")
     n_frames = len(gt)
-    g, d = _flatten(gt), _flatten(dt)
+    g, d = object_arrays(gt), object_arrays(dt)
     aos_ok = not bool(np.any(d.alpha == _INVALID_ALPHA))
     timings = {"prepare": time.perf_counter() - t0, "overlaps": 0.0, "matching": 0.0}
 
@@ -535,7 +356,7 @@ def evaluate_labels(gt: list[Labels], dt: list[Labels],
                              for k, name in enumerate(DIFFICULTIES)}
         cache: dict[tuple[str, float], tuple] = {}
         for s in SETS:
-            for mi, metric in enumerate(_BOX_METRICS):
+            for mi, metric in enumerate(BOX_METRICS):
                 thr = MIN_OVERLAP[s][cls][mi]
                 with_aos = metric == "bbox" and flags["aos"]
                 if not flags[metric]:
@@ -637,72 +458,3 @@ def evaluate(gt: Path, pred: Path, split_file: Path | None = None,
             raise FileNotFoundError(f"{ppath}: result file missing for frame {fid} (write an "
                                     f"empty file for a frame without detections)")
     return evaluate_labels(gts, dts, classes)
-
-
-# ---- reporting ---------------------------------------------------------------------------
-
-
-def _fmt(v) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
-
-
-def format_table(result: EvalResult) -> str:
-    """The results as text, in the layout the devkit's Python ports print and KITTI papers
-    quote: per class and overlap set an "AP@" (R11) and an "AP_R40@" block, each with bbox /
-    bev / 3d / aos rows of easy, moderate, hard AP in percent ("n/a": not evaluated)."""
-    lines = [f"KITTI object evaluation: {result.num_frames} frames, {result.num_gt} labelled "
-             f"objects, {result.num_dt} detections"]
-    for cls in result.classes:
-        n = result.num_valid_gt[cls]
-        lines.append("")
-        lines.append(f"{cls}: valid ground truths (easy, moderate, hard): {n['easy']}, "
-                     f"{n['moderate']}, {n['hard']}")
-        for s in SETS:
-            thr = ", ".join(f"{t:.2f}" for t in MIN_OVERLAP[s][cls])
-            for r, tag in (("R11", "AP"), ("R40", "AP_R40")):
-                lines.append(f"{cls} {tag}@{thr}:")
-                for m in METRICS:
-                    vals = result.ap[s][cls][m][r]
-                    lines.append(f"{m:<4} AP:" + ", ".join(_fmt(vals[d]) for d in DIFFICULTIES))
-    return "\n".join(lines) + "\n"
-
-
-def plot_pr_curves(result: EvalResult, out_dir: Path) -> list[Path]:
-    """Precision-recall PNGs: per class and overlap set, BEV and 3D side by side, one curve per
-    difficulty, on the devkit's recall axis (threshold i at i / 40). Returns the paths."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    colours = {"easy": "tab:green", "moderate": "tab:blue", "hard": "tab:red"}
-    for cls in result.classes:
-        for s in SETS:
-            fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
-            thr = MIN_OVERLAP[s][cls]
-            for ax, metric, title, t in ((axes[0], "bev", "Bird's eye view", thr[1]),
-                                         (axes[1], "3d", "3D", thr[2])):
-                curve = result.curves[s][cls][metric]
-                if curve is None:
-                    ax.text(0.5, 0.5, "not evaluated\n(no valid detections of this class)",
-                            ha="center", va="center", transform=ax.transAxes)
-                else:
-                    for k, dn in enumerate(DIFFICULTIES):
-                        ap40 = result.ap[s][cls][metric]["R40"][dn]
-                        ax.plot(curve.recall_axis, curve.precision[k], color=colours[dn],
-                                lw=2, label=f"{dn.capitalize()} (AP_R40 {ap40:.2f})")
-                    ax.legend(loc="lower left")
-                ax.set_xlim(0, 1)
-                ax.set_ylim(0, 1.02)
-                ax.set_xlabel("Recall")
-                ax.set_ylabel("Precision")
-                ax.set_title(f"{cls}, {title} (IoU > {t:g})")
-                ax.grid(alpha=0.3)
-            fig.tight_layout()
-            path = out_dir / f"pr_{cls.lower()}_{s}.png"
-            fig.savefig(path, dpi=100)
-            plt.close(fig)
-            paths.append(path)
-    return paths

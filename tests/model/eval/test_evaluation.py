@@ -13,40 +13,14 @@ import pytest
 from shapely.geometry import Polygon
 
 from yolo3d.model import geometry
-from yolo3d.model.eval.evaluation import (CLASSES, DIFFICULTIES, METRICS, MIN_OVERLAP, SETS, EvalResult,
-                              evaluate, evaluate_labels, format_table, plot_pr_curves)
+from tests.model.eval.frames import dontcare, frame, obj, perfect_frames
+from yolo3d.model.eval.evaluation import (CLASSES, DIFFICULTIES, METRICS, MIN_OVERLAP, SETS,
+                                          EvalResult, evaluate, evaluate_labels)
 from yolo3d.model.kitti import Labels, format_labels, parse_labels, read_labels
-
-# ---- building frames ---------------------------------------------------------------------
-
-
-def obj(type_="Car", *, x=0.0, z=20.0, y=1.6, bbox=(100.0, 100.0, 200.0, 160.0), occ=0,
-        trunc=0.0, alpha=0.0, ry=0.0, dims=(1.5, 1.6, 4.0), score=None) -> str:
-    """One label line; a result line when score is given."""
-    fields = [type_, repr(float(trunc)), str(occ), repr(float(alpha)),
-              *(repr(float(v)) for v in bbox), *(repr(float(v)) for v in dims),
-              *(repr(float(v)) for v in (x, y, z, ry))]
-    if score is not None:
-        fields.append(repr(float(score)))
-    return " ".join(fields)
-
-
-def frame(*lines: str) -> Labels:
-    return parse_labels("\n".join(lines))
-
-
-def dontcare(bbox) -> str:
-    return ("DontCare -1 -1 -10 " + " ".join(repr(float(v)) for v in bbox)
-            + " -1 -1 -1 -1000 -1000 -1000 -10")
 
 
 def ap(result: EvalResult, cls="Car", metric="bbox", r="R40", diff="moderate", s="strict"):
     return result.ap[s][cls][metric][r][diff]
-
-
-def perfect_frames(n: int, score=0.5):
-    """n frames with one easy Car each, detected exactly."""
-    return [frame(obj()) for _ in range(n)], [frame(obj(score=score)) for _ in range(n)]
 
 
 # ---- how few ground truths sample the recall axis ----------------------------------------
@@ -348,21 +322,6 @@ def test_json_layout():
                                  "Cyclist": {"easy": 0, "moderate": 0, "hard": 0}}
 
 
-def test_format_table_and_plots(tmp_path):
-    gt, dt = perfect_frames(80)
-    dt[0] = frame(obj(score=0.5), obj(x=10.0, bbox=(600, 100, 700, 160), score=0.9))
-    r = evaluate_labels(gt, dt, classes=("Car", "Pedestrian"))
-    text = format_table(r)
-    assert "Car AP@0.70, 0.70, 0.70" in text and "Car AP_R40@0.70, 0.50, 0.50" in text
-    assert "3d   AP:98.7654, 98.7654, 98.7654" in text
-    assert "n/a" in text  # Pedestrian has no detections
-    paths = plot_pr_curves(r, tmp_path / "plots")
-    assert [p.name for p in paths] == ["pr_car_strict.png", "pr_car_loose.png",
-                                       "pr_pedestrian_strict.png", "pr_pedestrian_loose.png"]
-    for p in paths:
-        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
-
-
 # ---- the devkit's loops, transcribed literally, as a reference ---------------------------
 
 _MIN_H, _MAX_OCC, _MAX_TR = (40, 25, 25), (0, 1, 2), (0.15, 0.3, 0.5)
@@ -641,7 +600,6 @@ def test_empty_result_files(kitti_root, tmp_path):
     for cls in CLASSES:
         assert not any(r.evaluated[cls].values())
         assert ap(r, cls=cls, metric="3d") is None
-    assert "n/a" in format_table(r)
 
 
 def test_missing_result_file(kitti_root, tmp_path):
