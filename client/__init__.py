@@ -17,8 +17,8 @@ import importlib
 
 _EXPORTS = {
     "Yolo3DClient": "yolo3d.client.sdk", "AsyncYolo3DClient": "yolo3d.client.sdk",
-    "Yolo3DError": "yolo3d.client.sdk", "Yolo3DHTTPError": "yolo3d.client.sdk",
-    "Yolo3DConnectionError": "yolo3d.client.sdk",
+    "Yolo3DError": "yolo3d.client.errors", "Yolo3DHTTPError": "yolo3d.client.errors",
+    "Yolo3DConnectionError": "yolo3d.client.errors",
     "DetectResponse": "yolo3d.client.models", "Detection": "yolo3d.client.models",
     "CameraBox": "yolo3d.client.models", "PointCounts": "yolo3d.client.models",
     "Timings": "yolo3d.client.models",

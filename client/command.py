@@ -14,6 +14,7 @@ The SDK (httpx, pydantic) is imported when the command runs, not when it is regi
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
@@ -22,6 +23,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from yolo3d import drawing
+
 if TYPE_CHECKING:
     from yolo3d.client.sdk import Yolo3DClient
     from yolo3d.client.models import Detection, DetectResponse
@@ -29,7 +32,6 @@ if TYPE_CHECKING:
 FORMATS = ("table", "json", "kitti")
 CLASS_COLOURS = {"Car": "#e6194b", "Pedestrian": "#4363d8", "Cyclist": "#f58231"}
 OTHER_COLOUR = "#911eb4"
-BEV_PIXEL = 0.1  # m per pixel of the rasterised point layer of --show
 
 
 class CommandError(Exception):
@@ -85,10 +87,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """The `detect` command -> exit status (see the module's docstring)."""
     try:
-        from yolo3d.client.sdk import Yolo3DConnectionError, Yolo3DError, Yolo3DHTTPError
+        # Loaded first for its httpx and pydantic: a base install lacks them, said in one line.
+        importlib.import_module("yolo3d.client.sdk")
     except ImportError as e:
         return _fail(f"the client needs httpx and pydantic ({e.name} is missing): "
                      "pip install httpx pydantic", 2)
+    from yolo3d.client.errors import Yolo3DConnectionError, Yolo3DError, Yolo3DHTTPError
     try:
         return _run(args)
     except BrokenPipeError:
@@ -234,7 +238,7 @@ def format_table(file: Path, r: DetectResponse) -> str:
 
 def kitti_lines(r: DetectResponse) -> list[str]:
     """The KITTI result lines of a response to a request with a calib."""
-    from yolo3d.client.sdk import Yolo3DError
+    from yolo3d.client.errors import Yolo3DError
 
     lines = []
     for d in r.detections:
@@ -286,61 +290,27 @@ def _ranges_from_points(points: np.ndarray) -> dict[str, tuple[float, float]]:
             for i, k in enumerate(("x_range", "y_range", "z_range"))}
 
 
-def bev_corners(d: Detection) -> np.ndarray:
-    """A detection -> its footprint (4, 2) x, y: front-left, front-right, rear-right, rear-left."""
-    c, s = np.cos(d.yaw), np.sin(d.yaw)
-    local = np.array([[d.l / 2, d.w / 2], [d.l / 2, -d.w / 2],
-                      [-d.l / 2, -d.w / 2], [-d.l / 2, d.w / 2]])
-    return local @ np.array([[c, s], [-s, c]]) + [d.x, d.y]
-
-
 def render_bev(points: np.ndarray, detections: list[Detection], out: Path,
                ranges: dict[str, tuple[float, float]] | None = None,
                title: str | None = None) -> Path:
-    """points (N, >=3) LiDAR frame + detections -> a bird's-eye-view PNG at `out`.
+    """points (N, >=3) LiDAR frame + detections -> a bird's-eye-view PNG at `out` (returned).
 
-    x (forward) points up, y (left) to the left, as seen from above. Points are grey, darker
-    the higher (the highest point of each 0.1 m pixel); each box is its rotated footprint with
-    a tick from the centre to the front, so a box facing the wrong way shows."""
-    import matplotlib
-
-    matplotlib.use("Agg")  # no display needed; --show writes a file
-    import matplotlib.pyplot as plt
-
+    ranges: the x/y/z ranges of the view ("x_range": (lo, hi), ...), the bulk of the cloud when
+    None. x (forward) points up, y (left) to the left, as seen from above. Points are grey,
+    darker the higher (the highest point of each 0.1 m pixel); each box is its rotated footprint
+    in its class's colour with a tick from the centre to the front, so a box facing the wrong
+    way shows."""
+    plt = drawing.pyplot()
     ranges = ranges or _ranges_from_points(points)
-    (x0, x1), (y0, y1), (z0, z1) = ranges["x_range"], ranges["y_range"], ranges["z_range"]
-    pts = np.asarray(points, dtype=np.float64)
-    pts = pts[np.isfinite(pts[:, :3]).all(axis=1)]
-    h, w = max(round((x1 - x0) / BEV_PIXEL), 1), max(round((y1 - y0) / BEV_PIXEL), 1)
-    row = np.floor((x1 - pts[:, 0]) / BEV_PIXEL).astype(np.int64)
-    col = np.floor((y1 - pts[:, 1]) / BEV_PIXEL).astype(np.int64)
-    ok = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-    height = np.clip((pts[ok, 2] - z0) / max(z1 - z0, 1e-6), 0.0, 1.0)
-    img = np.full(h * w, -np.inf)
-    np.maximum.at(img, row[ok] * w + col[ok], height)
-    img[np.isinf(img)] = np.nan
-
     fig, ax = plt.subplots(figsize=(7, 6.6), dpi=130)
-    ax.set_facecolor("white")
     # vmin below 0 keeps the lowest points a visible light grey rather than white.
-    ax.imshow(img.reshape(h, w), cmap="Greys", vmin=-0.35, vmax=1.0, interpolation="nearest",
-              extent=(y1, y0, x0, x1))
-    for d in detections:
-        colour = CLASS_COLOURS.get(d.cls, OTHER_COLOUR)
-        c = bev_corners(d)
-        ring = np.vstack([c, c[:1]])
-        ax.plot(ring[:, 1], ring[:, 0], color=colour, lw=1.2)
-        front = (c[0] + c[1]) / 2
-        ax.plot([d.y, front[1]], [d.x, front[0]], color=colour, lw=1.2)
-        ax.text(c[:, 1].max(), c[:, 0].max() + 0.8, f"{d.cls} {d.score:.2f}", color=colour,
-                fontsize=6, ha="left", va="bottom", clip_on=True)
-    ax.set_xlim(y1, y0)
-    ax.set_ylim(x0, x1)
-    ax.set_xlabel("y (m, left +)")
-    ax.set_ylabel("x (m, forward)")
-    ax.set_aspect("equal")
-    if title:
-        ax.set_title(title, fontsize=9)
+    drawing.draw_bev_points(ax, points, ranges["x_range"], ranges["y_range"], ranges["z_range"],
+                            cmap="Greys", vmin=-0.35, vmax=1.0, background="white", title=title)
+    if detections:
+        x, y, l, w, yaw = np.array([[d.x, d.y, d.l, d.w, d.yaw] for d in detections]).T
+        drawing.draw_footprints(ax, x, y, l, w, yaw,
+                                [CLASS_COLOURS.get(d.cls, OTHER_COLOUR) for d in detections],
+                                [f"{d.cls} {d.score:.2f}" for d in detections])
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()

@@ -10,85 +10,47 @@ from pathlib import Path
 
 import numpy as np
 
+from yolo3d import drawing
 from yolo3d.model import geometry, kitti
 from yolo3d.model.config import Config
 
 GT_COLOUR = "#2ecc40"
 PRED_COLOUR = "#ff2d2d"
-BEV_PIXEL = 0.1  # m per pixel of the rasterised point layer
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def bev_raster(points: np.ndarray, x_range: tuple[float, float], y_range: tuple[float, float],
-               z_range: tuple[float, float], pixel: float = BEV_PIXEL) -> np.ndarray:
-    """points (N, >=3) -> (H, W) float image, the highest point per pixel scaled to 0..1 over
-    z_range (NaN where a pixel holds no point). Row 0 is the far end (max x), column 0 is the
-    left (max y), so the image reads like a map seen from above with the car looking up."""
-    pts = np.asarray(points, dtype=np.float64)
-    pts = pts[np.isfinite(pts[:, :3]).all(axis=1)]
-    h = int(round((x_range[1] - x_range[0]) / pixel))
-    w = int(round((y_range[1] - y_range[0]) / pixel))
-    row = ((x_range[1] - pts[:, 0]) / pixel).astype(np.int64)
-    col = ((y_range[1] - pts[:, 1]) / pixel).astype(np.int64)
-    ok = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-    z = np.clip((pts[ok, 2] - z_range[0]) / (z_range[1] - z_range[0]), 0.0, 1.0)
-    img = np.full(h * w, -np.inf)
-    np.maximum.at(img, row[ok] * w + col[ok], z)
-    img[np.isinf(img)] = np.nan
-    return img.reshape(h, w)
-
-
-def _draw_bev_boxes(ax, boxes: np.ndarray, colour: str, names=None, scores=None) -> None:
-    """boxes (M, 7) LiDAR frame, drawn in the (-y, x) axes of `draw_bev`."""
-    if len(boxes) == 0:
-        return
-    corners = geometry.bev_corners(boxes)  # (M, 4, 2)
-    for i, c in enumerate(corners):
-        ring = np.vstack([c, c[:1]])
-        ax.plot(ring[:, 1], ring[:, 0], color=colour, lw=1.2)
-        front = (c[0] + c[3]) / 2
-        ax.plot([boxes[i, 1], front[1]], [boxes[i, 0], front[0]], color=colour, lw=1.2)
-        text = []
-        if names is not None:
-            text.append(str(names[i]))
+def _labels(n: int, names=None, scores=None) -> list[str]:
+    """n boxes' names (n,) and scores (n,) -> n labels "Car 0.87"; a NaN score (a label file's
+    ground truth has none) is left out."""
+    labels = []
+    for i in range(n):
+        text = [str(names[i])] if names is not None else []
         if scores is not None and np.isfinite(scores[i]):
             text.append(f"{scores[i]:.2f}")
-        if text:
-            ax.text(c[:, 1].max(), c[:, 0].max() + 0.8, " ".join(text), color=colour,
-                    fontsize=6, ha="left", va="bottom", clip_on=True)
+        labels.append(" ".join(text))
+    return labels
+
+
+def _draw_boxes(ax, boxes: np.ndarray, colour: str, names=None, scores=None) -> None:
+    """boxes (M, 7) LiDAR frame, names (M,), scores (M,), drawn onto an axes of `draw_bev`."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    drawing.draw_footprints(ax, boxes[:, 0], boxes[:, 1], boxes[:, 3], boxes[:, 4], boxes[:, 6],
+                            colour, _labels(len(boxes), names, scores))
 
 
 def draw_bev(ax, points: np.ndarray, gt_boxes: np.ndarray | None = None,
              pred_boxes: np.ndarray | None = None, *, config: Config | None = None,
              gt_names=None, pred_names=None, pred_scores=None, title: str | None = None) -> None:
-    """Draw a BEV onto a matplotlib axes. points (N, >=3), boxes (M, 7) in the LiDAR frame.
+    """Draw a BEV onto a matplotlib axes. points (N, >=3), boxes (M, 7) in the LiDAR frame,
+    names and scores (M,) each; the view is the config's x/y range, shaded over its z range.
 
     The horizontal axis is y (left of the car on the left), the vertical axis x (forward up)."""
     cfg = config or Config()
-    img = bev_raster(points, cfg.x_range, cfg.y_range, cfg.z_range)
-    ax.set_facecolor("black")
-    ax.imshow(img, cmap="viridis", vmin=0, vmax=1, interpolation="nearest",
-              extent=(cfg.y_range[1], cfg.y_range[0], cfg.x_range[0], cfg.x_range[1]))
+    drawing.draw_bev_points(ax, points, cfg.x_range, cfg.y_range, cfg.z_range, cmap="viridis",
+                            vmin=0.0, vmax=1.0, background="black", title=title)
     if gt_boxes is not None:
-        _draw_bev_boxes(ax, np.asarray(gt_boxes).reshape(-1, 7), GT_COLOUR, gt_names)
+        _draw_boxes(ax, gt_boxes, GT_COLOUR, gt_names)
     if pred_boxes is not None:
-        _draw_bev_boxes(ax, np.asarray(pred_boxes).reshape(-1, 7), PRED_COLOUR, pred_names,
-                        pred_scores)
-    ax.set_xlim(cfg.y_range[1], cfg.y_range[0])
-    ax.set_ylim(cfg.x_range[0], cfg.x_range[1])
-    ax.set_xlabel("y (m, left +)")
-    ax.set_ylabel("x (m, forward)")
-    ax.set_aspect("equal")
-    if title:
-        ax.set_title(title, fontsize=9)
+        _draw_boxes(ax, pred_boxes, PRED_COLOUR, pred_names, pred_scores)
 
 
 def draw_camera(ax, image: np.ndarray, calib: kitti.Calib, gt: kitti.Labels | None = None,
@@ -134,7 +96,7 @@ def render_frame(root: Path, frame_id: str, out: Path, predictions: Path | None 
 
     `predictions` is a folder of KITTI result files (a missing file for this frame means no
     predictions). Returns the paths written."""
-    plt = _pyplot()
+    plt = drawing.pyplot()
     paths = kitti.FramePaths(Path(root), frame_id, split)
     if not paths.velodyne.exists():
         raise FileNotFoundError(f"no velodyne scan {paths.velodyne}")

@@ -13,7 +13,7 @@ import pytest
 
 from tests.conftest import REPO
 from tests.serving import free_port
-from yolo3d.client.command import CLASS_COLOURS, add_parser, bev_corners, render_bev
+from yolo3d.client.command import CLASS_COLOURS, add_parser, render_bev
 from yolo3d.client.models import Detection
 
 FRAMES = ("000000", "000001", "000002")
@@ -159,16 +159,6 @@ def test_the_picture_draws_the_boxes_in_their_class_colour(kitti_root, tmp_path)
     # Without the model's ranges, the view is fitted to the cloud.
     render_bev(points[:, :3], [car], tmp_path / "fitted.png", ranges=None, title="fitted")
     assert plt.imread(tmp_path / "fitted.png").shape[0] > 500
-
-
-def test_bev_footprint_follows_the_heading():
-    d = Detection(cls="Car", score=0.5, x=10.0, y=2.0, z=-1.0, l=4.0, w=2.0, h=1.5,
-                  yaw=np.pi / 2)
-    c = bev_corners(d)
-    # Facing +y (left): the front edge (corners 0, 1) lies at y = 2 + l/2.
-    np.testing.assert_allclose(c[:2, 1], [4.0, 4.0], atol=1e-9)
-    np.testing.assert_allclose(sorted(c[:2, 0]), [9.0, 11.0], atol=1e-9)
-    np.testing.assert_allclose(c.mean(axis=0), [10.0, 2.0], atol=1e-9)
 
 
 def test_user_mistakes_are_one_line_and_status_2(server_url, kitti_root, capsys, tmp_path):

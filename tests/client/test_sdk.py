@@ -10,8 +10,6 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
-from email.utils import format_datetime
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from urllib.parse import parse_qs, urlsplit
 
@@ -27,7 +25,6 @@ from yolo3d.client import (
     Yolo3DError,
     Yolo3DHTTPError,
 )
-from yolo3d.client.sdk import calib_text, points_payload, retry_after_seconds, retry_delay
 
 FRAMES = ("000000", "000001", "000002")
 
@@ -340,25 +337,20 @@ def test_local_validation_sends_nothing(tmp_path):
         Yolo3DClient("http://localhost:8000", retries=-1)
 
 
-def test_payload_and_header_helpers(tmp_path):
-    strided = np.arange(24, dtype=np.float32).reshape(3, 8)[:, ::2]  # not C-contiguous
-    body, dims, _ = points_payload(strided)
-    assert body == np.ascontiguousarray(strided).tobytes() and dims == 4
-    body, dims, name = points_payload(bytearray(b"x" * 16), point_dims=4)
-    assert body == b"x" * 16 and dims == 4 and name == "points.bin"
-    f = tmp_path / "c.txt"
-    f.write_text("P0: 1 2 3\n")
-    assert calib_text(str(f)) == calib_text(f) == calib_text(b"P0: 1 2 3\n") == "P0: 1 2 3\n"
+def test_the_names_first_defined_here_still_import_from_sdk():
+    # User code imports them from yolo3d.client.sdk; they now live in its sibling modules.
+    from yolo3d.client import errors, payload, policy, progress, retry, sdk
 
-    assert retry_after_seconds("3") == 3.0 and retry_after_seconds(" 1.5 ") == 1.5
-    assert retry_after_seconds("-2") == 0.0
-    assert retry_after_seconds(None) is None and retry_after_seconds("soon") is None
-    now = datetime(2026, 1, 1, 12, 0, 0, tzinfo=timezone.utc)
-    assert retry_after_seconds(format_datetime(now + timedelta(seconds=7), usegmt=True),
-                               now=now) == 7.0
-    assert retry_delay(0, 0.5, None, 30) == 0.5 and retry_delay(3, 0.5, None, 30) == 4.0
-    assert retry_delay(10, 0.5, None, 30) == 30 and retry_delay(0, 0.5, 120.0, 30) == 30
-    assert retry_delay(2, 0.5, 0.0, 30) == 0.0
+    assert sdk.Yolo3DError is errors.Yolo3DError is Yolo3DError
+    assert sdk.Yolo3DHTTPError is Yolo3DHTTPError
+    assert sdk.Yolo3DConnectionError is Yolo3DConnectionError
+    assert sdk.points_payload is payload.points_payload and sdk.calib_text is payload.calib_text
+    assert sdk.detect_params is payload.detect_params and sdk.PointsInput is payload.PointsInput
+    assert sdk.CalibInput is payload.CalibInput and sdk.DETECT_PATH == "/v1/detect"
+    assert sdk.MODEL_PATH == "/v1/model" and sdk.ProgressCallback is progress.ProgressCallback
+    assert sdk.retry_after_seconds is retry.retry_after_seconds
+    assert sdk.retry_delay is retry.retry_delay and sdk.RETRY_STATUSES == {502, 503, 504}
+    assert sdk.log is policy.log and sdk.log.name == "yolo3d.client"
 
 
 def test_the_repr_hides_the_api_key():

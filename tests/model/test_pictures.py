@@ -1,21 +1,11 @@
-"""Pictures: the BEV raster is placed right, and rendered frames show boxes in the right colours."""
+"""Pictures: rendered frames show boxes in the right colours (the BEV raster and footprints
+themselves are tests/test_drawing.py's)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from yolo3d.model import kitti, pictures
-
-
-def test_bev_raster_places_points_and_keeps_the_highest():
-    pts = np.array([[10.05, 0.05, -1.0], [10.05, 0.05, 0.0], [0.05, 39.95, -3.0],
-                    [np.nan, 0.0, 0.0], [80.0, 0.0, 0.0]])
-    img = pictures.bev_raster(pts, (0.0, 70.4), (-40.0, 40.0), (-3.0, 1.0))
-    assert img.shape == (704, 800)
-    row, col = int((70.4 - 10.05) / 0.1), int((40.0 - 0.05) / 0.1)
-    assert img[row, col] == pytest.approx(0.75)  # z = 0 over [-3, 1], the higher of the two
-    assert img[703, 0] == pytest.approx(0.0)     # near (x small) is the bottom row, left is +y
-    assert np.isfinite(img).sum() == 2           # NaN and out-of-range points are dropped
 
 
 def _colour_pixels(png, rgb, tol=0.12):
