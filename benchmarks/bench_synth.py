@@ -12,8 +12,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from yolo3d.model.lidar_sim import cast
-from yolo3d.model.synthetic import SENSOR, build_scene, frame_rng, generate_dataset, generate_frame
+from yolo3d.model.synth.dataset import generate_dataset
+from yolo3d.model.synth.frame import frame_rng, generate_frame
+from yolo3d.model.synth.sensor import SENSOR, cast
+from yolo3d.model.synth.street import build_scene
 
 
 def main() -> None:

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from yolo3d.model import geometry, kitti
-from yolo3d.model.lidar_sim import infer_rings
-from yolo3d.model.synthetic import generate_frame
+from yolo3d.model.synth.frame import generate_frame
+from yolo3d.model.synth.sensor import infer_rings
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO / "samples" / "kitti"

@@ -2,17 +2,19 @@
 import numpy as np
 import pytest
 
-from yolo3d.model import lidar_sim as ls
+from yolo3d.model.synth.intersect import hit_boxes
+from yolo3d.model.synth.scene import Ground, SceneBuilder
+from yolo3d.model.synth.sensor import Sensor, cast, infer_rings
 
-FLAT = ls.Ground(h0=1.73)
+FLAT = Ground(h0=1.73)
 
 
-def _cast(sb: ls.SceneBuilder, seed=0, sensor=None, **kw):
-    return ls.cast(sb.build(), sensor or ls.Sensor(**kw), np.random.default_rng(seed))
+def _cast(sb: SceneBuilder, seed=0, sensor=None, **kw):
+    return cast(sb.build(), sensor or Sensor(**kw), np.random.default_rng(seed))
 
 
 def test_elevation_table_is_hdl64_like():
-    s = ls.Sensor()
+    s = Sensor()
     el = np.asarray(s.elevation_deg)
     assert s.n_beams == 64
     assert el[0] == pytest.approx(2.0) and el[-1] == pytest.approx(-24.9)
@@ -25,9 +27,9 @@ def test_elevation_table_is_hdl64_like():
 
 
 def test_flat_ground_rings_and_elevations():
-    sb = ls.SceneBuilder(ground=FLAT)
+    sb = SceneBuilder(ground=FLAT)
     scan = _cast(sb)
-    s = ls.Sensor()
+    s = Sensor()
     p = scan.points
     assert p.dtype == np.float32 and p.shape[1] == 4
     # Every beam below the horizon reaching the ground within range shows up as one ring.
@@ -38,7 +40,7 @@ def test_flat_ground_rings_and_elevations():
     near = np.hypot(p[:, 0], p[:, 1]) < 30
     assert np.abs(p[near, 2] + 1.73).max() < 0.05
     # Stored ring by ring with the azimuth increasing, like KITTI: rings can be re-inferred.
-    assert np.array_equal(ls.infer_rings(p), np.searchsorted(np.unique(scan.ring), scan.ring))
+    assert np.array_equal(infer_rings(p), np.searchsorted(np.unique(scan.ring), scan.ring))
     assert np.all((p[:, 3] >= 0) & (p[:, 3] <= 1))
     # No point inside the sensor's own car.
     (x0, x1), (y0, y1), _ = s.ego_box
@@ -46,7 +48,7 @@ def test_flat_ground_rings_and_elevations():
 
 
 def test_box_returns_points_at_its_distance():
-    sb = ls.SceneBuilder(ground=FLAT)
+    sb = SceneBuilder(ground=FLAT)
     obj = sb.new_object()
     sb.box((20.0, 0.0, -0.8), (4.0, 2.0, 1.8), albedo=0.5, obj=obj)
     scan = _cast(sb, dropout=0.0)
@@ -61,7 +63,7 @@ def test_box_returns_points_at_its_distance():
 
 def test_object_behind_another_is_hidden():
     def scene(with_blocker: bool):
-        sb = ls.SceneBuilder(ground=FLAT)
+        sb = SceneBuilder(ground=FLAT)
         target = sb.new_object()
         sb.box((25.0, 0.0, -0.9), (4.0, 1.8, 1.6), obj=target)
         if with_blocker:
@@ -77,7 +79,7 @@ def test_object_behind_another_is_hidden():
 
 
 def test_cylinder_and_ellipsoid_ranges():
-    sb = ls.SceneBuilder(ground=FLAT)
+    sb = SceneBuilder(ground=FLAT)
     pole = sb.new_object()
     sb.cylinder(0.0, 12.0, -1.73, 3.0, 0.3, obj=pole)
     ball = sb.new_object()
@@ -99,24 +101,24 @@ def test_cylinder_and_ellipsoid_ranges():
 def test_windows_match_brute_force(yaw):
     """Restricting each primitive to the columns and beams it subtends loses no hit: also for
     boxes straddling the azimuth wrap (behind and at column 0) and one around the sensor."""
-    sb = ls.SceneBuilder(ground=FLAT)
+    sb = SceneBuilder(ground=FLAT)
     placements = [(-12.0, 0.0), (8.0, 0.05), (3.0, -6.0), (-2.0, 30.0)]
     for x, y in placements:
         sb.box((x, y, -0.5), (3.0, 1.6, 2.4), yaw=yaw, pitch=0.1, albedo=0.4, obj=sb.new_object())
     sb.box((0.0, 0.0, 3.0), (30.0, 30.0, 0.5), albedo=0.4)  # a roof over the sensor
     scene = sb.build()
-    s = ls.Sensor(dropout=0.0, detect_scale=1e-12, max_range=200)
-    scan = ls.cast(scene, s, np.random.default_rng(1))
+    s = Sensor(dropout=0.0, detect_scale=1e-12, max_range=200)
+    scan = cast(scene, s, np.random.default_rng(1))
     dirs = s.ray_directions(scan.phase).reshape(-1, 3)
     for k in range(len(placements)):
-        hit, _, _ = ls._hit_boxes(dirs, np.repeat(scene.box_centre[k:k + 1], len(dirs), 0),
+        hit, _, _ = hit_boxes(dirs, np.repeat(scene.box_centre[k:k + 1], len(dirs), 0),
                                   np.repeat(scene.box_half[k:k + 1], len(dirs), 0),
                                   np.repeat(scene.box_rot[k:k + 1], len(dirs), 0))
         assert scan.rays_total[k] == hit.sum() > 0
 
 
 def test_porosity_lets_rays_through():
-    sb = ls.SceneBuilder(ground=FLAT)
+    sb = SceneBuilder(ground=FLAT)
     hedge = sb.new_object()
     sb.box((8.0, 0.0, -1.0), (0.5, 6.0, 1.5), porosity=0.4, obj=hedge)
     scan = _cast(sb, dropout=0.0)
@@ -132,7 +134,7 @@ def test_porosity_lets_rays_through():
 
 def test_deterministic_for_rng_and_drops_dark_far_returns():
     def run(seed):
-        sb = ls.SceneBuilder(ground=ls.Ground(h0=1.7, slope=(0.01, -0.005), curvature=1e-5,
+        sb = SceneBuilder(ground=Ground(h0=1.7, slope=(0.01, -0.005), curvature=1e-5,
                                              waves=((0.03, 0.3, 0.1, 1.0),)))
         # Far walls: at 100 m a dark surface is near the detection limit, a bright one is not.
         sb.box((100.0, 10.0, 0.0), (1.0, 10.0, 4.0), albedo=0.01, obj=sb.new_object())
@@ -150,36 +152,3 @@ def test_deterministic_for_rng_and_drops_dark_far_returns():
     # Reflectance follows the albedo near by, and fades towards 0 far away as in KITTI.
     assert np.median(a.points[a.obj == 2, 3]) + 0.2 < np.median(a.points[a.obj == 3, 3])
     assert np.median(a.points[a.obj == 1, 3]) < 0.1
-
-
-def test_ground_hit_on_a_hill_is_the_first_crossing():
-    # A rise of 5 % grade change and a dip, each starting ahead of the sensor, on a tilted road.
-    rng = np.random.default_rng(0)
-    az = rng.uniform(-np.pi, np.pi, 4000)
-    el = rng.uniform(np.radians(-25), np.radians(3), 4000)
-    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
-    for grade in (0.05, -0.04):
-        ground = ls.Ground(h0=1.73, slope=(0.004, -0.006), curvature=1e-5,
-                           hill_along=(np.cos(0.05), np.sin(0.05)), hill_start=12.0,
-                           hill_length=25.0, hill_grade=grade)
-        keep, t, _ = ls._hit_ground(d, ground, 120.0)
-        assert keep.sum() > 2000
-        p = t[keep, None] * d[keep]
-        np.testing.assert_allclose(p[:, 2], ground.height(p[:, 0], p[:, 1]), atol=1e-9)
-        # Nothing crossed earlier: every sample before the hit is above the ground.
-        for frac in np.linspace(0.02, 0.98, 25):
-            q = frac * p
-            assert np.all(q[:, 2] > ground.height(q[:, 0], q[:, 1]) - 1e-9)
-        far = np.hypot(p[:, 0], p[:, 1]) > 45
-        ahead = far & (p[:, 0] > 0)
-        # Beyond the curve the road is higher (lower) by grade * (s - start - length / 2).
-        assert np.sign(np.median(p[ahead, 2] + 1.73)) == np.sign(grade)
-        # The gradient is the height's derivative.
-        x, y = p[:50, 0], p[:50, 1]
-        gx, gy = ground.gradient(x, y)
-        h = 1e-5
-        np.testing.assert_allclose(gx, (ground.height(x + h, y) - ground.height(x - h, y)) / (2 * h), atol=1e-6)
-        np.testing.assert_allclose(gy, (ground.height(x, y + h) - ground.height(x, y - h)) / (2 * h), atol=1e-6)
-    # Rays that rise never meet a level ground.
-    keep, _, _ = ls._hit_ground(np.array([[1.0, 0.0, 0.05]]) / np.hypot(1, 0.05), ls.Ground(h0=1.73), 120.0)
-    assert not keep.any()
