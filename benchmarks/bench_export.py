@@ -30,8 +30,7 @@ import torch
 from yolo3d.export.onnx_export import export_graphs
 from yolo3d.model import kitti
 from yolo3d.model.config import get_config
-from yolo3d.model.train.dataset import with_batch_index
-from yolo3d.model.networks import Yolo3D, scatter_to_bev
+from yolo3d.model.networks import Yolo3D, scatter_to_bev, with_batch_index
 from yolo3d.model.voxelize import voxelize
 
 SAMPLES = Path(__file__).resolve().parents[1] / "samples" / "kitti"
@@ -59,9 +58,9 @@ def bench_preset(preset: str, runs: int) -> dict[str, float]:
     net = ort.InferenceSession(str(net_path), so, providers=["CPUExecutionProvider"])
     points = kitti.read_velodyne(SAMPLES / "training" / "velodyne" / "000001.bin")
     v = voxelize(points, cfg)
-    tv, tn = torch.from_numpy(v.voxels), torch.from_numpy(v.num_points.astype(np.int64))
+    tv, tn = torch.from_numpy(v.point_features), torch.from_numpy(v.num_points.astype(np.int64))
     tc = torch.from_numpy(with_batch_index(v.coords, 0))
-    features = vfe.run(None, {"voxels": v.voxels, "num_points": v.num_points})[0]
+    features = vfe.run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
     tf = torch.from_numpy(features)
 
     def torch_net():
@@ -70,7 +69,7 @@ def bench_preset(preset: str, runs: int) -> dict[str, float]:
     with torch.inference_mode():
         out = {
             "torch vfe": _median_ms(lambda: model.fln(tv, tn), runs),
-            "ort vfe": _median_ms(lambda: vfe.run(None, {"voxels": v.voxels,
+            "ort vfe": _median_ms(lambda: vfe.run(None, {"voxels": v.point_features,
                                                          "num_points": v.num_points}), runs),
             "torch 3dnet": _median_ms(torch_net, runs),
             "ort 3dnet": _median_ms(lambda: net.run(None, {"features": features,
@@ -104,7 +103,7 @@ def bench_grid(preset: str, runs: int) -> dict[str, float]:
     vfe = ort.InferenceSession(str(vfe_path), providers=["CPUExecutionProvider"])
     points = kitti.read_velodyne(SAMPLES / "training" / "velodyne" / "000001.bin")
     v = voxelize(points, cfg)
-    features = vfe.run(None, {"voxels": v.voxels, "num_points": v.num_points})[0]
+    features = vfe.run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
     c = cfg.fln_out
 
     def host_grid():

@@ -124,7 +124,7 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv,
     sizes = []
     for pts in frames:
         v = voxelize(pts, cfg)
-        sizes.append((pts.nbytes, v.voxels.nbytes + v.num_points.nbytes + v.coords.nbytes))
+        sizes.append((pts.nbytes, v.point_features.nbytes + v.num_points.nbytes + v.coords.nbytes))
     floor_bufs = [(np.empty_like(pts), np.empty(out // 4 + 1, dtype=np.float32))
                   for pts, (_, out) in zip(frames, sizes)]
 

@@ -106,7 +106,7 @@ def calibration_inputs(vfe_path: Path, data: Path, config: Config, frames: int) 
     feeds = []
     for fid in ids:
         v = voxelize(kitti.read_velodyne(kitti.FramePaths(data, fid).velodyne), config)
-        features = vfe.run(None, {"voxels": v.voxels, "num_points": v.num_points})[0]
+        features = vfe.run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
         feeds.append({"features": features, "coords": v.coords})
     return feeds
 

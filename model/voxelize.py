@@ -56,17 +56,22 @@ _ROW = np.dtype((np.void, 7 * 4))
 class Voxels:
     """The voxels of one cloud, and what happened to its points.
 
-    voxels (V, T, 7) float32: x, y, z, r, x - vx, y - vy, z - vz per kept point, zero past
-    num_points; num_points (V,) int32 in 1..T; coords (V, 3) int32 voxel indices (z, y, x),
-    sorted by linear index z * H * W + y * W + x.
+    point_features (V, T, 7) float32, the VFE's input (as `point_features()` computes them):
+    x, y, z, r, x - vx, y - vy, z - vz per point in a slot, zero past num_points; num_points
+    (V,) int32 in 1..T; coords (V, 3) int32 voxel indices (z, y, x), sorted by linear index
+    z * H * W + y * W + x.
+
+    Of the points: `points_kept` are the finite ones inside the range (the service's
+    `points.kept`); `points_in_voxels` are those of them that got a slot, after the T cut and
+    the voxel cap.
     """
 
-    voxels: np.ndarray
+    point_features: np.ndarray
     num_points: np.ndarray
     coords: np.ndarray
     points_received: int  # rows of the input
     points_nonfinite: int  # dropped: NaN or Inf in x, y, z or r
-    points_in_range: int  # finite and inside the range
+    points_kept: int  # finite and inside the range
     voxels_before_cap: int  # non-empty voxels before max_voxels applied
 
     @property
@@ -75,21 +80,22 @@ class Voxels:
 
     @property
     def points_out_of_range(self) -> int:
-        return self.points_received - self.points_nonfinite - self.points_in_range
+        return self.points_received - self.points_nonfinite - self.points_kept
 
     @property
-    def points_kept(self) -> int:
+    def points_in_voxels(self) -> int:
         """Points that made it into a slot (after the T cut and the voxel cap)."""
         return int(self.num_points.sum())
 
     def counts(self) -> dict[str, int]:
-        """The numbers a caller reports (a server log line, a training statistic)."""
+        """The numbers a caller reports (a server log line, a training statistic), each under
+        its attribute's name."""
         return {
             "points_received": self.points_received,
             "points_nonfinite": self.points_nonfinite,
             "points_out_of_range": self.points_out_of_range,
-            "points_in_range": self.points_in_range,
             "points_kept": self.points_kept,
+            "points_in_voxels": self.points_in_voxels,
             "voxels_before_cap": self.voxels_before_cap,
             "voxels": self.num_voxels,
         }
@@ -98,8 +104,8 @@ class Voxels:
 def voxelize(points: np.ndarray, config: Config) -> Voxels:
     """points (N, >=4) x, y, z, r (LiDAR frame; extra columns ignored) -> Voxels.
 
-    Output shapes: voxels (V, T, 7) float32, num_points (V,) int32, coords (V, 3) int32 (z, y, x)
-    with V <= config.max_voxels and T = config.max_points_per_voxel. The same cloud, in any row
+    Output shapes: point_features (V, T, 7) float32, num_points (V,) int32, coords (V, 3) int32
+    (z, y, x) with V <= config.max_voxels and T = config.max_points_per_voxel. The same cloud, in any row
     order, gives bit-identical output. Raises ValueError for anything but a 2-D numeric array
     with at least 4 columns.
     """
@@ -146,12 +152,12 @@ def voxelize(points: np.ndarray, config: Config) -> Voxels:
     # the same pages frame after frame instead of returning them and faulting them back in.
     del inside, key, order, key_sorted, keep, starts
     return Voxels(
-        voxels=_features(kept, num, t),
+        point_features=_features(kept, num, t),
         num_points=num.astype(np.int32),
         coords=coords,
         points_received=n,
         points_nonfinite=nonfinite,
-        points_in_range=m,
+        points_kept=m,
         voxels_before_cap=nv_all,
     )
 
@@ -436,11 +442,11 @@ def _features(kept: np.ndarray, num: np.ndarray, t: int, valid: np.ndarray | Non
 
 def _empty(t: int, received: int, nonfinite: int) -> Voxels:
     return Voxels(
-        voxels=np.zeros((0, t, 7), dtype=np.float32),
+        point_features=np.zeros((0, t, 7), dtype=np.float32),
         num_points=np.zeros(0, dtype=np.int32),
         coords=np.zeros((0, 3), dtype=np.int32),
         points_received=received,
         points_nonfinite=nonfinite,
-        points_in_range=0,
+        points_kept=0,
         voxels_before_cap=0,
     )

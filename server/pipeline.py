@@ -19,17 +19,24 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 
+from yolo3d.model import kitti
 from yolo3d.model.coding import decode_candidates, make_anchors
 from yolo3d.model.config import Config
 from yolo3d.model.nms import Detections, select_detections
+from yolo3d.model.results import detections_to_labels
 from yolo3d.model.voxelize import Voxels, voxelize
 from yolo3d.server.bundle import Bundle, BundleError, load_bundle
 
-PROVIDERS = ("auto", "cuda", "openvino", "cpu")
-PRECISIONS = ("auto", "fp32", "fp16", "bf16", "int8")
+# The Literals type the service's settings (a bad YOLO3D_PROVIDER fails there); the tuples are
+# the same values for the checks of runtime_candidates.
+Provider = Literal["auto", "cuda", "openvino", "cpu"]
+Precision = Literal["auto", "fp32", "fp16", "bf16", "int8"]
+PROVIDERS: tuple[str, ...] = get_args(Provider)
+PRECISIONS: tuple[str, ...] = get_args(Precision)
 STAGES = ("voxelize", "vfe", "3dnet", "decode_nms")
 log = logging.getLogger("yolo3d.pipeline")
 _ORT_NAME = {"cuda": "CUDAExecutionProvider", "openvino": "OpenVINOExecutionProvider",
@@ -40,14 +47,28 @@ class RuntimeUnavailable(ValueError):
     """The requested execution provider or precision cannot run here."""
 
 
+@dataclass(frozen=True, eq=False)
+class DetectOptions:
+    """What one run keeps, checked against the bundle and resolved: the thresholds (the
+    config's where none was given), the classes as indices (K',) int64 into config.classes
+    (None: all), at most max_detections (None: no limit)."""
+
+    score_threshold: float
+    nms_iou: float
+    classes: np.ndarray | None
+    max_detections: int | None
+
+
 @dataclass
 class PipelineResult:
     """One cloud's detections and what it took: voxels holds the point and voxel counts,
-    timings_ms the stages' wall times (voxelize, vfe, 3dnet, decode_nms, total)."""
+    timings_ms the stages' wall times (voxelize, vfe, 3dnet, decode_nms, total). labels: the
+    detections in KITTI's camera-2 frame (detections_to_labels), when a calib was given."""
 
     detections: Detections
     voxels: Voxels
     timings_ms: dict[str, float] = field(default_factory=dict)
+    labels: kitti.Labels | None = None
 
 
 def runtime_candidates(provider: str, precision: str, bundle: Bundle,
@@ -184,10 +205,21 @@ class Pipeline:
 
     def detect(self, points: np.ndarray, score_threshold: float | None = None,
                nms_iou: float | None = None, classes: tuple[str, ...] | None = None,
-               max_detections: int | None = None) -> PipelineResult:
+               max_detections: int | None = None, calib: kitti.Calib | None = None,
+               image_size: tuple[int, int] = kitti.DEFAULT_IMAGE_SIZE) -> PipelineResult:
         """points (N, >=4) float32 LiDAR frame (x, y, z, reflectance 0..1; extra columns and
         rows with NaN/Inf are dropped and counted) -> PipelineResult. Thresholds default to the
-        bundle's config; `classes` restricts the output to those class names."""
+        bundle's config; `classes` restricts the output to those class names; with a calib the
+        result carries the camera-frame labels too (image_size: width, height in pixels)."""
+        options = self.options(score_threshold, nms_iou, classes, max_detections)
+        return self.run(points, options, calib, image_size)
+
+    def options(self, score_threshold: float | None = None, nms_iou: float | None = None,
+                classes: tuple[str, ...] | None = None,
+                max_detections: int | None = None) -> DetectOptions:
+        """A run's options, checked and resolved; ValueError for one out of range or a class
+        name this model does not have. Apart from `run` so that the service can refuse a
+        request before it reads the upload."""
         cfg = self.config
         score_threshold = cfg.score_threshold if score_threshold is None else float(score_threshold)
         nms_iou = cfg.nms_iou if nms_iou is None else float(nms_iou)
@@ -197,43 +229,47 @@ class Pipeline:
             raise ValueError(f"nms_iou must be in (0, 1], got {nms_iou}")
         if max_detections is not None and max_detections < 1:
             raise ValueError(f"max_detections must be >= 1, got {max_detections}")
-        class_idx = self.class_indices(classes)
+        class_idx = None
+        if classes is not None:
+            unknown = [c for c in classes if c not in cfg.classes]
+            if unknown:
+                raise ValueError(f"unknown classes {unknown}; this model detects "
+                                 f"{', '.join(cfg.classes)}")
+            class_idx = np.array([cfg.classes.index(c) for c in classes], dtype=np.int64)
+        return DetectOptions(score_threshold, nms_iou, class_idx, max_detections)
 
+    def run(self, points: np.ndarray, options: DetectOptions, calib: kitti.Calib | None = None,
+            image_size: tuple[int, int] = kitti.DEFAULT_IMAGE_SIZE) -> PipelineResult:
+        """points (N, >=4) float32 -> PipelineResult, as detect does, with options that
+        Pipeline.options resolved."""
+        cfg = self.config
         t0 = time.perf_counter()
         vox = voxelize(points, cfg)
         t1 = time.perf_counter()
         if len(vox.coords) == 0:  # nothing in range: no boxes, by definition, and no graph run
-            empty = Detections(np.zeros((0, 7)), np.zeros(0), np.zeros(0, dtype=np.int64))
+            det = Detections(np.zeros((0, 7)), np.zeros(0), np.zeros(0, dtype=np.int64))
             ms = {"voxelize": (t1 - t0) * 1e3, "vfe": 0.0, "3dnet": 0.0, "decode_nms": 0.0}
-            return PipelineResult(empty, vox, {**ms, "total": sum(ms.values())})
-        features = self._features(vox)
-        t2 = time.perf_counter()
-        head = self._head(vox, features)
-        t3 = time.perf_counter()
-        boxes, objectness, probs = decode_candidates(head[0], self.anchors, cfg, score_threshold)
-        det = select_detections(boxes, objectness, probs, score_threshold, nms_iou,
-                                max_detections=max_detections, classes=class_idx)
-        t4 = time.perf_counter()
-        ms = dict(zip(STAGES, np.diff([t0, t1, t2, t3, t4]) * 1e3))
-        return PipelineResult(det, vox, {**{k: float(v) for k, v in ms.items()},
-                                         "total": (t4 - t0) * 1e3})
-
-    def class_indices(self, classes: tuple[str, ...] | None) -> np.ndarray | None:
-        """Class names -> their indices (K',) int64, None for all; ValueError for an unknown one."""
-        if classes is None:
-            return None
-        known = self.config.classes
-        unknown = [c for c in classes if c not in known]
-        if unknown:
-            raise ValueError(f"unknown classes {unknown}; this model detects {', '.join(known)}")
-        return np.array([known.index(c) for c in classes], dtype=np.int64)
+        else:
+            features = self._features(vox)
+            t2 = time.perf_counter()
+            head = self._head(vox, features)
+            t3 = time.perf_counter()
+            boxes, objectness, probs = decode_candidates(head[0], self.anchors, cfg,
+                                                         options.score_threshold)
+            det = select_detections(boxes, objectness, probs, options.score_threshold,
+                                    options.nms_iou, max_detections=options.max_detections,
+                                    classes=options.classes)
+            t4 = time.perf_counter()
+            ms = {k: float(v) for k, v in zip(STAGES, np.diff([t0, t1, t2, t3, t4]) * 1e3)}
+        labels = None if calib is None else detections_to_labels(det, cfg, calib, image_size)
+        return PipelineResult(det, vox, {**ms, "total": (time.perf_counter() - t0) * 1e3}, labels)
 
     def _features(self, vox: Voxels) -> np.ndarray:
-        """vfe.onnx: voxels -> features (N, C)."""
-        return self._vfe.run(None, {"voxels": vox.voxels, "num_points": vox.num_points})[0]
+        """vfe.onnx: point features (V, T, 7) + num_points (V,) -> voxel features (V, C)."""
+        return self._vfe.run(None, {"voxels": vox.point_features, "num_points": vox.num_points})[0]
 
     def _head(self, vox: Voxels, features: np.ndarray) -> np.ndarray:
-        """3dnet.onnx: features (N, C) + coords -> head (1, A*(8+K), H', W')."""
+        """3dnet.onnx: voxel features (V, C) + coords (V, 3) -> head (1, A*(8+K), H', W')."""
         return self._net.run(None, {"features": features, "coords": vox.coords})[0]
 
     def head(self, points: np.ndarray) -> np.ndarray:

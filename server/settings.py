@@ -6,6 +6,8 @@ from pathlib import Path
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from yolo3d.server.pipeline import Precision, Provider
+
 
 class Settings(BaseSettings):
     """`YOLO3D_MODEL=/bundles/x yolo3d serve` is the same as `yolo3d serve --model /bundles/x`."""
@@ -16,8 +18,8 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)
     workers: int = Field(default=1, ge=1, description="uvicorn worker processes")
-    provider: str = Field(default="auto", description="auto, cuda, openvino or cpu")
-    precision: str = Field(default="auto", description="auto, fp32, fp16, bf16 or int8")
+    provider: Provider = Field(default="auto", description="auto, cuda, openvino or cpu")
+    precision: Precision = Field(default="auto", description="auto, fp32, fp16, bf16 or int8")
     threads: int | None = Field(default=None, ge=1,
                                 description="onnxruntime threads per session (default: all cores)")
     api_key: SecretStr | None = Field(default=None,

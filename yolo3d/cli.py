@@ -10,7 +10,7 @@ from yolo3d import __version__
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from yolo3d.model.synthetic import generate_dataset
+    from yolo3d.model.synth.dataset import generate_dataset
 
     summary = generate_dataset(Path(args.out), frames=args.frames, seed=args.seed,
                                workers=args.workers, val_fraction=args.val_fraction)
@@ -58,31 +58,16 @@ def _model_info(args: argparse.Namespace) -> int:
 
 
 def _train_config(args: argparse.Namespace):
-    """The preset, then a JSON config file, then the command line's explicit overrides."""
-    import dataclasses
-    import json
+    """The preset, then a JSON config file, then the command line's explicit overrides ->
+    (config, the train fields the command line set)."""
+    from yolo3d.model.config import Config
 
-    from yolo3d.model.config import Config, get_config
-
-    config = get_config(args.preset)
-    if args.config:
-        text = Path(args.config).read_text()
-        try:
-            overrides = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{args.config}: not valid JSON ({e})") from None
-        base = config.to_dict()
-        train = {**base["train"], **overrides.pop("train", {})}
-        config = Config.from_dict({**base, **overrides, "train": train})
     train_over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
                                     ("lr", args.lr), ("workers", args.workers),
                                     ("val_every", args.val_every),
                                     ("precision", args.precision)) if v is not None}
-    if train_over:
-        config = config.replace(train=dataclasses.replace(config.train, **train_over))
-    if args.seed is not None:
-        config = config.replace(seed=args.seed)
-    return config, train_over
+    seed = {} if args.seed is None else {"seed": args.seed}
+    return Config.from_layers(args.preset, args.config, train=train_over, **seed), train_over
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -100,26 +85,27 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _predict(args: argparse.Namespace) -> int:
-    from yolo3d.model.results import predict_split, split_frame_ids, write_results
+    from yolo3d.model.results import predict_to_dir, split_frame_ids
 
     ids = split_frame_ids(Path(args.data), args.split)
-    if args.checkpoint:  # the PyTorch model, as training validates it
-        from yolo3d.model.train.loop import predict_to_dir
+    if args.checkpoint:  # the PyTorch model, as training validates it: on the camera's view
+        from yolo3d.model.predict import checkpoint_detector
 
-        n = predict_to_dir(Path(args.checkpoint), Path(args.data), args.split, Path(args.out),
-                           score_threshold=args.score_threshold, device=args.device)
-    else:  # the bundle, through the very pipeline the server runs
+        detect, config = checkpoint_detector(Path(args.checkpoint), args.device,
+                                             args.score_threshold)
+        crop_to_fov = config.train.crop_to_fov
+    else:  # the bundle, through the very pipeline the server runs: on the whole cloud
         from yolo3d.server.pipeline import Pipeline
 
         pipeline = Pipeline(args.model, provider=args.provider, precision=args.precision)
-        thr = (pipeline.config.eval_score_threshold if args.score_threshold is None
-               else args.score_threshold)
-        print(f"model {pipeline.bundle.name} ({pipeline.config.preset}, {pipeline.bundle.hash}) "
+        config, crop_to_fov = pipeline.config, False
+        thr = config.eval_score_threshold if args.score_threshold is None else args.score_threshold
+        print(f"model {pipeline.bundle.name} ({config.preset}, {pipeline.bundle.hash}) "
               f"on {pipeline.runtime}", file=sys.stderr)
-        _, dts = predict_split(lambda pts: pipeline.detect(pts, score_threshold=thr).detections,
-                               Path(args.data), ids, pipeline.config, progress=True)
-        write_results(Path(args.out), ids, dts)
-        n = len(ids)
+
+        def detect(points):
+            return pipeline.detect(points, score_threshold=thr).detections
+    n = predict_to_dir(detect, Path(args.data), ids, Path(args.out), config, crop_to_fov)
     print(f"wrote {n} result files to {args.out}")
     return 0
 
@@ -141,46 +127,11 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    import logging
-    import os
-
-    import signal
-
-    from yolo3d.server.bundle import load_bundle
-    from yolo3d.server.pipeline import resolve_runtime
-    from yolo3d.server.settings import Settings
+    from yolo3d.server.serve import serve
 
     given = {k: getattr(args, k) for k in ("model", "host", "port", "workers", "provider",
                                            "precision", "threads") if getattr(args, k) is not None}
-    settings = Settings(**given)  # the command line over YOLO3D_* variables over defaults
-    # Check the bundle before binding the port: a bad one is one clear line and exit 2.
-    bundle = load_bundle(settings.model)
-    resolve_runtime(settings.provider, settings.precision, bundle)  # cuda asked, none here: say so
-    logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s: %(message)s")
-    import uvicorn
-
-    common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
-                  timeout_graceful_shutdown=30, timeout_keep_alive=5)
-    pipeline = None
-    if settings.workers == 1:
-        from yolo3d.server.app import create_app, load_pipeline
-
-        # Loaded before the port is bound, so that a bundle failing at load time (a graph's
-        # embedded config or role, onnxruntime refusing a file) is one line and exit 2 too.
-        pipeline = load_pipeline(settings)
-    print(f"yolo3d serve: {bundle.name} ({bundle.preset}, {bundle.hash}) on "
-          f"http://{settings.host}:{settings.port}", file=sys.stderr, flush=True)
-    # uvicorn drains in-flight requests on SIGTERM, then re-raises the signal; a drained
-    # shutdown is a clean exit, so the re-raised signal ends the process with status 0.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    if pipeline is not None:
-        uvicorn.run(create_app(settings, pipeline), **common)
-    else:
-        # Each worker process builds its own app, from the environment.
-        for key, value in given.items():
-            os.environ[f"YOLO3D_{key.upper()}"] = str(value)
-        uvicorn.run("yolo3d.server.app:create_app", factory=True, workers=settings.workers, **common)
-    return 0
+    return serve(given)  # the command line over YOLO3D_* variables over defaults
 
 
 def build_parser() -> argparse.ArgumentParser:

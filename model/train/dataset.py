@@ -17,9 +17,10 @@ import numpy as np
 import torch
 
 from yolo3d.model import geometry, kitti
-from yolo3d.model.train.augment import augment
 from yolo3d.model.coding import make_anchors
 from yolo3d.model.config import Config
+from yolo3d.model.networks import with_batch_index
+from yolo3d.model.train.augment import augment
 from yolo3d.model.train.targets import assign_targets
 from yolo3d.model.voxelize import voxelize
 
@@ -66,12 +67,6 @@ def load_frame(root: Path, frame_id: str, config: Config) -> Frame:
     return Frame(frame_id, points, boxes[keep], classes, boxes[ignore], calib, all_labels)
 
 
-def with_batch_index(coords: np.ndarray, b: int) -> np.ndarray:
-    """Voxel coords (V, 3) z, y, x -> (V, 4) int64 batch index b, z, y, x."""
-    return np.concatenate([np.full((len(coords), 1), b, dtype=np.int64),
-                           coords.astype(np.int64)], axis=1)
-
-
 class KittiDataset(torch.utils.data.Dataset):
     """Frames of a KITTI-layout root for training or validation.
 
@@ -104,7 +99,7 @@ class KittiDataset(torch.utils.data.Dataset):
         t = assign_targets(gt, frame.classes, self.anchors, self.config)
         return {
             "frame_id": frame.frame_id,
-            "voxels": vox.voxels,
+            "voxels": vox.point_features,
             "num_points": vox.num_points,
             "coords": vox.coords,
             "obj": t.obj,

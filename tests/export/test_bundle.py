@@ -18,7 +18,7 @@ from yolo3d.model import kitti
 from yolo3d.model.checkpoint import load_checkpoint, model_from_checkpoint
 from yolo3d.model.coding import make_anchors
 from yolo3d.model.config import Config
-from yolo3d.model.train.loop import predict_points
+from yolo3d.model.predict import predict_points
 from yolo3d.server.bundle import load_bundle, sha256
 from yolo3d.server.pipeline import Pipeline
 
@@ -98,7 +98,7 @@ def test_served_pipeline_gives_pytorchs_detections(bundle_dir, clouds):
 
 
 def test_head_parity(bundle_dir, clouds):
-    from yolo3d.model.train.dataset import with_batch_index
+    from yolo3d.model.networks import with_batch_index
     from yolo3d.model.voxelize import voxelize
 
     model, config, _ = model_from_checkpoint(CHECKPOINT)
@@ -106,7 +106,8 @@ def test_head_parity(bundle_dir, clouds):
     for pts in clouds:
         v = voxelize(pts, config)
         with torch.no_grad():
-            ref = model(torch.from_numpy(v.voxels), torch.from_numpy(v.num_points.astype(np.int64)),
+            ref = model(torch.from_numpy(v.point_features),
+                        torch.from_numpy(v.num_points.astype(np.int64)),
                         torch.from_numpy(with_batch_index(v.coords, 0)), 1).numpy()
         out = pipeline.head(pts)
         assert np.linalg.norm(out - ref) / np.linalg.norm(ref) <= 1e-4

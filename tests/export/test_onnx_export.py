@@ -11,15 +11,15 @@ from tests.conftest import SAMPLE_IDS
 from yolo3d.export.onnx_export import OPSET, export_graphs
 from yolo3d.model import kitti
 from yolo3d.model.config import get_config
-from yolo3d.model.train.dataset import with_batch_index
-from yolo3d.model.networks import Yolo3D
+from yolo3d.model.networks import Yolo3D, with_batch_index
 from yolo3d.model.voxelize import voxelize
 
 
 def _torch_head(model, v):
     coords = with_batch_index(v.coords, 0)
     with torch.no_grad():
-        return model(torch.from_numpy(v.voxels), torch.from_numpy(v.num_points.astype(np.int64)),
+        return model(torch.from_numpy(v.point_features),
+                     torch.from_numpy(v.num_points.astype(np.int64)),
                      torch.from_numpy(coords), 1).numpy()
 
 
@@ -38,7 +38,7 @@ def exported(kitti_root, tmp_path_factory):
 
 
 def _ort_head(sessions, v):
-    features = sessions[0].run(None, {"voxels": v.voxels, "num_points": v.num_points})[0]
+    features = sessions[0].run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
     return sessions[1].run(None, {"features": features, "coords": v.coords})[0]
 
 
@@ -76,8 +76,8 @@ def test_edge_sizes(exported, n):
         v = voxelize(pts, cfg)
         assert len(v.coords) == cfg.max_voxels
     else:
-        v = type(v)(v.voxels[:n], v.num_points[:n], v.coords[:n], v.points_received,
-                    v.points_nonfinite, v.points_in_range, v.voxels_before_cap)
+        v = type(v)(v.point_features[:n], v.num_points[:n], v.coords[:n], v.points_received,
+                    v.points_nonfinite, v.points_kept, v.voxels_before_cap)
     out = _ort_head(sessions, v)
     ref = _torch_head(model, v)
     assert out.shape == (1, cfg.head_channels, *cfg.output_grid) and np.isfinite(out).all()

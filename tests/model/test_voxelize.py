@@ -26,13 +26,13 @@ def cloud(rows) -> np.ndarray:
 def assert_same(a: Voxels, b: Voxels) -> None:
     assert np.array_equal(a.coords, b.coords)
     assert np.array_equal(a.num_points, b.num_points)
-    assert np.array_equal(a.voxels, b.voxels)  # bit-identical, slot order included
+    assert np.array_equal(a.point_features, b.point_features)  # bit-identical, slot order included
     assert a.counts() == b.counts()
 
 
 def slot_rows(v: Voxels, i: int) -> np.ndarray:
     """The kept rows of voxel i, sorted by x then y (to compare sets of points)."""
-    rows = v.voxels[i, : v.num_points[i]]
+    rows = v.point_features[i, : v.num_points[i]]
     return rows[np.lexsort((rows[:, 1], rows[:, 0]))]
 
 
@@ -70,7 +70,7 @@ def test_hand_made_cloud_known_voxels_and_features():
         [1.5, 0.5, 0.2, 0.5],     # voxel x1 y2 z1
     ])
     v = voxelize(pts, small())
-    assert v.voxels.shape == (3, 4, 7) and v.voxels.dtype == np.float32
+    assert v.point_features.shape == (3, 4, 7) and v.point_features.dtype == np.float32
     assert v.num_points.dtype == np.int32 and v.coords.dtype == np.int32
     # Sorted by (z, y, x).
     assert v.coords.tolist() == [[0, 0, 0], [1, 2, 1], [1, 3, 3]]
@@ -80,12 +80,12 @@ def test_hand_made_cloud_known_voxels_and_features():
                          [0.7, -1.2, -0.1, 0.3, 0.1, 0.15, 0.2]], dtype=np.float32)
     np.testing.assert_allclose(slot_rows(v, 0), expected, atol=1e-6)
     # A lone point is its own centroid.
-    np.testing.assert_allclose(v.voxels[1, 0], [1.5, 0.5, 0.2, 0.5, 0, 0, 0], atol=1e-7)
-    np.testing.assert_allclose(v.voxels[2, 0], [3.2, 1.9, 0.5, 0.9, 0, 0, 0], atol=1e-7)
+    np.testing.assert_allclose(v.point_features[1, 0], [1.5, 0.5, 0.2, 0.5, 0, 0, 0], atol=1e-7)
+    np.testing.assert_allclose(v.point_features[2, 0], [3.2, 1.9, 0.5, 0.9, 0, 0, 0], atol=1e-7)
     # Padded slots are zero.
-    assert not v.voxels[0, 2:].any() and not v.voxels[1:, 1:].any()
+    assert not v.point_features[0, 2:].any() and not v.point_features[1:, 1:].any()
     assert v.counts() == {"points_received": 4, "points_nonfinite": 0, "points_out_of_range": 0,
-                          "points_in_range": 4, "points_kept": 4, "voxels_before_cap": 3,
+                          "points_kept": 4, "points_in_voxels": 4, "voxels_before_cap": 3,
                           "voxels": 3}
 
 
@@ -102,10 +102,11 @@ def test_matches_a_loop_over_points_from_the_documented_policy():
         for i, rows in enumerate(ref.values()):
             n = len(rows)
             assert v.num_points[i] == n
-            assert np.array_equal(v.voxels[i, :n, :4], rows)
+            assert np.array_equal(v.point_features[i, :n, :4], rows)
             centroid = rows[:, :3].astype(np.float64).mean(axis=0)
-            np.testing.assert_allclose(v.voxels[i, :n, 4:], rows[:, :3] - centroid, atol=2e-6)
-            assert not v.voxels[i, n:].any()
+            np.testing.assert_allclose(v.point_features[i, :n, 4:], rows[:, :3] - centroid,
+                                       atol=2e-6)
+            assert not v.point_features[i, n:].any()
 
 
 def test_order_of_input_points_does_not_matter():
@@ -136,7 +137,7 @@ def test_range_borders_min_in_max_out():
         [np.nextafter(np.float32(0), np.float32(-1)), 0.5, 0.5, 0.9],  # just below min: out
     ])
     v = voxelize(pts, cfg)
-    assert v.points_in_range == 5 and v.points_out_of_range == 4
+    assert v.points_kept == 5 and v.points_out_of_range == 4
     assert v.coords.tolist() == [[0, 2, 1], [1, 0, 1], [1, 2, 0], [1, 3, 0], [1, 3, 3]]
     assert v.coords[:, 2].max() == 3  # the point just below max is in the last voxel
 
@@ -149,8 +150,8 @@ def test_range_borders_are_exact_against_the_real_number():
     pts = cloud([[f03, 0.5, 0.5, 0.1], [np.nextafter(f03, np.float32(0)), 0.5, 0.5, 0.2],
                  [np.float32(0.9), 0.5, 0.5, 0.3]])
     v = voxelize(pts, cfg)
-    assert v.points_in_range == 2
-    assert sorted(v.voxels[:, 0, 3].tolist()) == pytest.approx([0.1, 0.3])
+    assert v.points_kept == 2
+    assert sorted(v.point_features[:, 0, 3].tolist()) == pytest.approx([0.1, 0.3])
     assert sorted(v.coords[:, 2].tolist()) == [0, 1]
     # float32(0.7) is below 0.7, so inside, but (0.7f - 0) * 10 rounds to 7.0 in float32: it must
     # land in the last voxel (6), not past the grid.
@@ -171,7 +172,7 @@ def test_paper_range_borders():
     ])
     v = voxelize(pts, cfg)
     w, h, d = cfg.grid_size
-    assert v.points_in_range == 2
+    assert v.points_kept == 2
     assert v.coords.tolist() == [[0, 0, 0], [d - 1, h - 1, w - 1]]
 
 
@@ -195,7 +196,7 @@ def test_range_test_is_the_same_in_the_blocks_and_the_remainder(n):
     got = vz._in_range(pts, *vz._range_bounds(cfg))
     assert got.shape == (n,) and np.array_equal(got, expected)
     v = voxelize(pts, cfg)
-    assert v.points_in_range == expected.sum()
+    assert v.points_kept == expected.sum()
     assert v.points_nonfinite == (~np.isfinite(pts)).any(axis=1).sum()
 
 
@@ -209,10 +210,11 @@ def test_nonfinite_points_are_dropped_and_counted():
     ])
     pts = np.concatenate([bad[:2], good[:1], bad[2:], good[1:]])
     v = voxelize(pts, small())
-    assert v.points_nonfinite == 6 and v.points_in_range == 3 and v.points_out_of_range == 0
-    assert np.isfinite(v.voxels).all()
+    assert v.points_nonfinite == 6 and v.points_kept == 3 and v.points_out_of_range == 0
+    assert np.isfinite(v.point_features).all()
     ref = voxelize(good, small())
-    assert np.array_equal(v.voxels, ref.voxels) and np.array_equal(v.coords, ref.coords)
+    assert np.array_equal(v.point_features, ref.point_features)
+    assert np.array_equal(v.coords, ref.coords)
     # Only the first 4 columns count: NaN in an extra column drops nothing.
     extra = np.column_stack([good, np.full(len(good), np.nan, dtype=np.float32)])
     assert voxelize(extra, small()).points_nonfinite == 0
@@ -227,17 +229,17 @@ def test_more_than_t_points_are_sampled_deterministically():
     cfg = small()
     v = voxelize(pts, cfg)
     i = int(np.flatnonzero((v.coords == [1, 2, 1]).all(axis=1))[0])
-    assert v.num_points[i] == 4 and v.points_kept == 5
-    kept = v.voxels[i, :4, :4]
+    assert v.num_points[i] == 4 and v.points_in_voxels == 5
+    kept = v.point_features[i, :4, :4]
     # A subset of the voxel's points, no point twice.
     matches = (kept[:, None, :] == inside[None, :, :]).all(axis=2)
     assert (matches.sum(axis=1) == 1).all() and len(set(matches.argmax(axis=1))) == 4
     # Offsets from the centroid of the kept points, not of all 20.
-    np.testing.assert_allclose(v.voxels[i, :4, 4:], kept[:, :3] - kept[:, :3].mean(axis=0),
+    np.testing.assert_allclose(v.point_features[i, :4, 4:], kept[:, :3] - kept[:, :3].mean(axis=0),
                                atol=1e-6)
     assert_same(v, voxelize(pts[::-1].copy(), cfg))
     # Another seed draws another sample (20 choose 4 = 4845 of them).
-    others = [frozenset(map(tuple, voxelize(pts, small(seed=s)).voxels[i, :4, :4].tolist()))
+    others = [frozenset(map(tuple, voxelize(pts, small(seed=s)).point_features[i, :4, :4].tolist()))
               for s in range(1, 6)]
     assert any(o != frozenset(map(tuple, kept.tolist())) for o in others)
 
@@ -249,7 +251,7 @@ def test_sampling_is_uniform_over_seeds():
                            rng.uniform(0, 1, n)]).astype(np.float32)
     chosen = np.zeros(n, dtype=int)
     for s in range(seeds):
-        kept = voxelize(pts, small(max_points_per_voxel=t, seed=s)).voxels[0, :, 0]
+        kept = voxelize(pts, small(max_points_per_voxel=t, seed=s)).point_features[0, :, 0]
         chosen += np.isin(pts[:, 0], kept)
     # Each point kept with probability t / n = 1/4: 100 of 400, sd 8.7; 40 is 4.6 sd.
     assert np.abs(chosen - seeds * t / n).max() < 40, chosen
@@ -265,7 +267,7 @@ def test_voxel_cap_keeps_the_densest_voxels():
     # The 5-, 3- and 2-point voxels, in (z, y, x) order; T = 4 cuts the 5 to 4.
     assert v.coords.tolist() == [[1, 2, 0], [1, 2, 2], [1, 3, 0]]
     assert v.num_points.tolist() == [4, 3, 2]
-    assert v.points_kept == 9 and v.points_in_range == 12
+    assert v.points_in_voxels == 9 and v.points_kept == 12
     assert_same(v, voxelize(pts[::-1].copy(), small(max_voxels=3)))
 
 
@@ -292,11 +294,11 @@ def test_empty_cloud_and_cloud_out_of_range():
     for pts in (np.zeros((0, 4), np.float32), np.zeros((0, 5), np.float32),
                 cloud([[-1.0, 0.0, 0.0, 0.5], [80.0, 0.0, 0.0, 0.5], [10.0, 0.0, 5.0, 0.5]])):
         v = voxelize(pts, cfg)
-        assert v.voxels.shape == (0, t, 7) and v.voxels.dtype == np.float32
+        assert v.point_features.shape == (0, t, 7) and v.point_features.dtype == np.float32
         assert v.num_points.shape == (0,) and v.num_points.dtype == np.int32
         assert v.coords.shape == (0, 3) and v.coords.dtype == np.int32
         assert v.points_received == len(pts) and v.points_out_of_range == len(pts)
-        assert v.points_kept == 0 and v.voxels_before_cap == 0
+        assert v.points_in_voxels == 0 and v.voxels_before_cap == 0
 
 
 def test_extra_columns_and_other_dtypes():
@@ -333,7 +335,7 @@ def test_grids_too_large_for_the_packed_sort_key_take_the_exact_path():
     ref = reference(pts, cfg)
     assert [tuple(c) for c in v.coords.tolist()] == list(ref)
     for i, rows in enumerate(ref.values()):
-        assert np.array_equal(v.voxels[i, : len(rows), :4], rows)
+        assert np.array_equal(v.point_features[i, : len(rows), :4], rows)
     assert_same(v, voxelize(pts[::-1].copy(), cfg))
 
 
@@ -358,12 +360,12 @@ def test_point_features_is_the_feature_step_of_voxelize():
     pts = np.column_stack([rng.uniform(0, 4, 400), rng.uniform(-2, 2, 400),
                            rng.uniform(-1, 1, 400), rng.uniform(0, 1, 400)]).astype(np.float32)
     v = voxelize(pts[:60], small())
-    raw = v.voxels[..., :4].copy()
-    assert np.array_equal(point_features(raw, v.num_points), v.voxels)
+    raw = v.point_features[..., :4].copy()
+    assert np.array_equal(point_features(raw, v.num_points), v.point_features)
     # Whatever the pad slots hold is ignored.
     pad = np.arange(4)[None, :] >= v.num_points[:, None]
     raw[pad] = 999.0
-    assert np.array_equal(point_features(raw, v.num_points), v.voxels)
+    assert np.array_equal(point_features(raw, v.num_points), v.point_features)
     with pytest.raises(ValueError):
         point_features(raw[..., :3], v.num_points)
     with pytest.raises(ValueError):
@@ -388,19 +390,19 @@ def test_real_kitti_frames(kitti_points, preset):
         assert 5000 < v.num_voxels <= cfg.max_voxels
         assert v.voxels_before_cap == v.num_voxels  # KITTI fits under both caps
         assert v.points_nonfinite == 0
-        assert 40_000 < v.points_in_range < len(pts)
+        assert 40_000 < v.points_kept < len(pts)
         z, y, x = v.coords.T
         assert (z >= 0).all() and (z < d).all() and (y >= 0).all() and (y < h).all()
         assert (x >= 0).all() and (x < w).all()
         lin = (z.astype(np.int64) * h + y) * w + x
         assert (np.diff(lin) > 0).all()  # sorted, no voxel twice
         assert v.num_points.min() >= 1 and v.num_points.max() == t
-        assert v.points_kept == v.num_points.sum() < v.points_in_range
+        assert v.points_in_voxels == v.num_points.sum() < v.points_kept
         # Padded slots zero, used slots hold real points (a point at exactly 0,0,0,0 is unlikely).
         used = np.arange(t)[None, :] < v.num_points[:, None]
-        assert not v.voxels[~used].any() and v.voxels[used][:, :3].any(axis=1).all()
+        assert not v.point_features[~used].any() and v.point_features[used][:, :3].any(axis=1).all()
         # Every kept point lies in its voxel, and so does the centroid: offsets < a voxel.
-        vox = v.voxels[used]
+        vox = v.point_features[used]
         cell = np.repeat(v.coords[:, ::-1], v.num_points, axis=0)
         size = np.array(cfg.voxel_size, dtype=np.float32)
         inner = (vox[:, :3] - lows) / size - cell

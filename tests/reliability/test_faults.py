@@ -448,12 +448,15 @@ def test_the_api_key_guards_every_route_but_health_and_docs(guarded):
         for path in sorted(OPEN_ROUTES | {"/docs", "/openapi.json"}):
             assert c.get(path).status_code == 200, path
     # No route escapes the schema (include_in_schema=False) and so this check: the app's own
-    # route table holds only the schema's paths and FastAPI's docs pages.
+    # route table holds only the schema's paths and FastAPI's docs pages. iter_route_contexts
+    # walks the included routers too (app.routes holds them unexpanded).
+    from fastapi.routing import iter_route_contexts
+
     from yolo3d.server.app import create_app
     from yolo3d.server.settings import Settings
 
     app = create_app(Settings(api_key=KEY))
-    served = {r.path for r in app.routes}
+    served = {route.path for route in iter_route_contexts(app.routes)}
     assert served - set(schema["paths"]) <= DOCS_ROUTES, served - set(schema["paths"])
 
 

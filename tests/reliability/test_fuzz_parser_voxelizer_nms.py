@@ -26,8 +26,9 @@ from yolo3d.model.config import Config, get_config
 from yolo3d.model.iou import bev_iou_lidar
 from yolo3d.model.nms import rotated_nms, select_detections
 from yolo3d.model.voxelize import voxelize
-from yolo3d.server.app import ClientError, _parse_points
 from yolo3d.server.pipeline import Pipeline
+from yolo3d.server.request import parse_points
+from yolo3d.server.service import ClientError
 
 F32_MAX = float(np.finfo(np.float32).max)
 NAN, INF = float("nan"), float("inf")
@@ -167,7 +168,7 @@ def test_parser_refuses_with_a_4xx_or_returns_n_by_4_float32(body, point_dims, r
     row = 4 * point_dims
     try:
         with np.errstate(all="ignore"):  # a scale below float32's range divides by zero
-            pts = _parse_points(body, point_dims, reflectance_scale, max_points)
+            pts = parse_points(body, point_dims, reflectance_scale, max_points)
     except ClientError as e:
         assert e.status in (400, 413)
         assert isinstance(e.detail, str) and len(e.detail.split()) >= 4  # a sentence
@@ -189,12 +190,12 @@ def test_parser_refuses_with_a_4xx_or_returns_n_by_4_float32(body, point_dims, r
 def test_parser_a_million_points_of_five_columns():
     rng = np.random.default_rng(7)
     rows = rng.uniform(-50, 50, (1_000_000, 5)).astype("<f4")
-    pts = _parse_points(rows.tobytes(), 5, 255.0, 2_000_000)
+    pts = parse_points(rows.tobytes(), 5, 255.0, 2_000_000)
     assert pts.shape == (1_000_000, 4) and pts.dtype == np.float32
     assert np.array_equal(pts[:, :3], rows[:, :3])
     assert np.array_equal(pts[:, 3], rows[:, 3] / np.float32(255.0))
     with pytest.raises(ClientError) as e:
-        _parse_points(rows.tobytes(), 5, 1.0, 999_999)
+        parse_points(rows.tobytes(), 5, 1.0, 999_999)
     assert e.value.status == 413
 
 
@@ -228,7 +229,7 @@ def check_voxels(points: np.ndarray, cfg: Config):
     v = len(vox.coords)
 
     # Shapes and dtypes as documented.
-    assert vox.voxels.shape == (v, t, 7) and vox.voxels.dtype == np.float32
+    assert vox.point_features.shape == (v, t, 7) and vox.point_features.dtype == np.float32
     assert vox.num_points.shape == (v,) and vox.num_points.dtype == np.int32
     assert vox.coords.shape == (v, 3) and vox.coords.dtype == np.int32
     assert v <= cfg.max_voxels
@@ -238,7 +239,7 @@ def check_voxels(points: np.ndarray, cfg: Config):
     assert vox.points_received == len(points)
     assert vox.points_nonfinite == int((~np.isfinite(pts4).all(axis=1)).sum())
     inside = reference_in_range(pts4, cfg)
-    assert vox.points_in_range == int(inside.sum())
+    assert vox.points_kept == int(inside.sum())
     assert vox.points_out_of_range >= 0
     # Voxels: in the grid, sorted by linear index without repeats, 1..T points each.
     w, h, d = cfg.grid_size
@@ -247,10 +248,10 @@ def check_voxels(points: np.ndarray, cfg: Config):
     assert (np.diff(linear) > 0).all()
     assert ((vox.num_points >= 1) & (vox.num_points <= t)).all()
     # Features finite, pad slots all zero.
-    assert np.isfinite(vox.voxels).all()
+    assert np.isfinite(vox.point_features).all()
     slot = np.arange(t)[None, :]
     pad = slot >= vox.num_points[:, None]
-    assert not vox.voxels[pad].any()
+    assert not vox.point_features[pad].any()
 
     # Per voxel, against the documented assignment of the in-range points.
     kept_pts = pts4[inside]
@@ -265,7 +266,7 @@ def check_voxels(points: np.ndarray, cfg: Config):
         n = int(vox.num_points[i])
         assert n == min(t, len(groups[c]))
         kept_counts.append(len(groups[c]))
-        rows = vox.voxels[i, :n]
+        rows = vox.point_features[i, :n]
         # The kept x, y, z, r are input points of that voxel (as a multiset) ...
         have = collections.Counter(groups[c])
         for r in rows[:, :4]:
@@ -286,7 +287,7 @@ def check_voxels(points: np.ndarray, cfg: Config):
 def assert_same_voxels(a, b) -> None:
     assert np.array_equal(a.coords, b.coords)
     assert np.array_equal(a.num_points, b.num_points)
-    assert np.array_equal(a.voxels, b.voxels)
+    assert np.array_equal(a.point_features, b.point_features)
     assert a.counts() == b.counts()
 
 
@@ -304,8 +305,8 @@ def test_voxelizer_invariants_and_permutation_invariance(preset, points, seed):
     cfg = CONFIGS[preset]
     vox = check_voxels(points, cfg)
     # What the examples covered (shown by pytest --hypothesis-show-statistics).
-    event("in range: " + ("none" if not vox.points_in_range else
-                          "1-9" if vox.points_in_range < 10 else "10+"))
+    event("in range: " + ("none" if not vox.points_kept else
+                          "1-9" if vox.points_kept < 10 else "10+"))
     event("non-finite rows" if vox.points_nonfinite else "all finite")
     event("T cut" if (vox.num_points == cfg.max_points_per_voxel).any() else "no T cut")
     event("voxel cap" if vox.voxels_before_cap > cfg.max_voxels else "no voxel cap")
@@ -324,18 +325,19 @@ def test_voxelizer_named_cases_have_the_expected_counts(preset):
     nan = check_voxels(NAMED_CLOUDS[2], cfg)
     assert nan.points_nonfinite == 7 and len(nan.coords) == 0
     huge = check_voxels(NAMED_CLOUDS[4], cfg)
-    assert huge.points_nonfinite == 0 and huge.points_in_range == 0 and len(huge.coords) == 0
+    assert huge.points_nonfinite == 0 and huge.points_kept == 0 and len(huge.coords) == 0
     dup = check_voxels(NAMED_CLOUDS[5], cfg)
     assert len(dup.coords) == 1 and dup.num_points.tolist() == [t]
-    assert (dup.voxels[0, :, :4] == NAMED_CLOUDS[5][0]).all() and not dup.voxels[0, :, 4:].any()
+    assert (dup.point_features[0, :, :4] == NAMED_CLOUDS[5][0]).all()
+    assert not dup.point_features[0, :, 4:].any()
     cluster = check_voxels(NAMED_CLOUDS[6], cfg)
     assert len(cluster.coords) == 1 and cluster.num_points.tolist() == [t]
     borders = check_voxels(NAMED_CLOUDS[7], cfg)
-    assert borders.points_in_range == 0 and borders.points_nonfinite == 0
+    assert borders.points_kept == 0 and borders.points_nonfinite == 0
     corner = check_voxels(NAMED_CLOUDS[8], cfg)
-    assert corner.points_in_range == 1 and corner.coords.tolist() == [[0, 0, 0]]
+    assert corner.points_kept == 1 and corner.coords.tolist() == [[0, 0, 0]]
     extra = check_voxels(NAMED_CLOUDS[9], cfg)
-    assert extra.points_nonfinite == 0 and extra.points_in_range == 3
+    assert extra.points_nonfinite == 0 and extra.points_kept == 3
 
 
 def test_voxelizer_float64_beyond_float32_is_nonfinite():
@@ -343,7 +345,7 @@ def test_voxelizer_float64_beyond_float32_is_nonfinite():
     pts = np.array([[1e39, 0, 0, 0], [1.0, 1.0, -1.0, 1e300], [1.0, 1.0, -1.0, 0.5]])
     with np.errstate(over="ignore"):
         vox = voxelize(pts, CONFIGS["paper"])
-    assert vox.points_nonfinite == 2 and vox.points_in_range == 1 and len(vox.coords) == 1
+    assert vox.points_nonfinite == 2 and vox.points_kept == 1 and len(vox.coords) == 1
 
 
 @pytest.mark.parametrize("preset", ["paper", "fast"])
@@ -356,19 +358,20 @@ def test_voxelizer_a_million_points_in_range(preset):
     pts = pts.astype(np.float32)
     vox = voxelize(pts, cfg)
     t = cfg.max_points_per_voxel
-    assert vox.points_in_range == int(reference_in_range(pts, cfg).sum()) > 999_000
+    assert vox.points_kept == int(reference_in_range(pts, cfg).sum()) > 999_000
     assert vox.points_nonfinite == 0
     # A million uniform points fill far more voxels than the cap: exactly max_voxels survive.
     assert vox.voxels_before_cap > cfg.max_voxels and len(vox.coords) == cfg.max_voxels
-    assert vox.voxels.shape == (cfg.max_voxels, t, 7) and np.isfinite(vox.voxels).all()
+    assert vox.point_features.shape == (cfg.max_voxels, t, 7)
+    assert np.isfinite(vox.point_features).all()
     assert ((vox.num_points >= 1) & (vox.num_points <= t)).all()
     w, h, d = cfg.grid_size
     assert ((vox.coords >= 0) & (vox.coords < [d, h, w])).all()
-    assert not vox.voxels[np.arange(t)[None, :] >= vox.num_points[:, None]].any()
+    assert not vox.point_features[np.arange(t)[None, :] >= vox.num_points[:, None]].any()
     # Every kept point lies in its voxel's box (float32 rounding aside).
     valid = np.arange(t)[None, :] < vox.num_points[:, None]
     cell = np.broadcast_to(vox.coords[:, None, ::-1], (len(vox.coords), t, 3))[valid]
-    xyz = vox.voxels[valid][:, :3].astype(np.float64)
+    xyz = vox.point_features[valid][:, :3].astype(np.float64)
     low = np.array(lo) + cell * np.array(cfg.voxel_size)
     assert ((xyz >= low - 1e-4) & (xyz <= low + np.array(cfg.voxel_size) + 1e-4)).all()
 
@@ -379,10 +382,10 @@ def test_voxelizer_a_million_points_in_one_voxel(preset):
     t = cfg.max_points_per_voxel
     pts = one_voxel_cloud(1_000_000, seed=3)
     vox = voxelize(pts, cfg)
-    assert vox.points_in_range == 1_000_000 and vox.voxels_before_cap == 1
+    assert vox.points_kept == 1_000_000 and vox.voxels_before_cap == 1
     assert len(vox.coords) == 1 and vox.num_points.tolist() == [t]
     assert vox.coords.tolist() == reference_voxel(pts[:1], cfg).tolist()
-    rows = vox.voxels[0]
+    rows = vox.point_features[0]
     assert np.isfinite(rows).all()
     # T distinct input points, and the offsets are from their centroid.
     assert len({r.tobytes() for r in rows[:, :4]}) == t

@@ -35,6 +35,8 @@ from tests.conftest import REPO, SAMPLE_IDS
 from tests.serving import free_port, read_answer, serve, wait_ready
 from yolo3d.model import geometry, kitti
 from yolo3d.model.config import Config
+from yolo3d.model.nms import Detections
+from yolo3d.model.results import detections_to_labels
 from yolo3d.server.bundle import DEFAULT_BUNDLE, sha256
 from yolo3d.server.pipeline import Pipeline, PipelineResult
 from yolo3d.server.settings import Settings
@@ -142,6 +144,13 @@ def _same_detections(got: list[dict], want: PipelineResult, pipeline: Pipeline) 
                                    rtol=0, atol=1e-6)
 
 
+def _as_detections(got: list[dict], pipeline: Pipeline) -> Detections:
+    """The answer's detections (D) -> Detections: boxes (D, 7), scores (D,), classes (D,)."""
+    boxes = [[d[k] for k in ("x", "y", "z", "l", "w", "h", "yaw")] for d in got]
+    return Detections(np.array(boxes), np.array([d["score"] for d in got]),
+                      np.array([pipeline.config.classes.index(d["class"]) for d in got]))
+
+
 def _multipart(points: bytes, calib: str | None = None) -> dict:
     files = {"points": ("frame.bin", points, "application/octet-stream")}
     if calib is not None:
@@ -185,7 +194,7 @@ def test_raw_and_multipart_match_the_pipeline(client, frames, pipeline):
                                 files=_multipart(f.bin))
             body = _ok(r)
             _same_detections(body["detections"], want, pipeline)
-            assert body["points"] == {"received": len(f.points), "kept": want.voxels.points_in_range,
+            assert body["points"] == {"received": len(f.points), "kept": want.voxels.points_kept,
                                       "dropped_invalid": 0}
             assert body["voxels"] == len(want.voxels.coords)
             assert set(body["timings_ms"]) == STAGES
@@ -215,6 +224,16 @@ def test_calib_gives_camera_boxes_and_kitti_lines(client, frames, pipeline):
         dets = _ok(r)["detections"]
         want = pipeline.detect(f.points, score_threshold=LOW)
         _same_detections(dets, want, pipeline)
+        # To the bit, the camera frame is detections_to_labels (what `yolo3d predict` writes) of
+        # the answer's own LiDAR boxes: JSON carries float64 exactly.
+        exact = detections_to_labels(_as_detections(dets, pipeline), pipeline.config, f.calib,
+                                     (width, height))
+        lines = kitti.format_labels(exact).splitlines()
+        assert [d["camera"] for d in dets] == [
+            {"bbox": exact.bbox[i].tolist(), "location": exact.location[i].tolist(),
+             "dimensions": exact.dimensions[i].tolist(), "rotation_y": float(exact.rotation_y[i]),
+             "alpha": float(exact.alpha[i]), "truncated": float(exact.truncated[i]),
+             "kitti_line": lines[i]} for i in range(len(exact))]
         det = want.detections  # the camera boxes of the pipeline's own boxes, computed here
         location, dimensions, rotation_y = geometry.lidar_to_camera_boxes(det.boxes, f.calib)
         labels = geometry.lidar_boxes_to_labels(
@@ -335,7 +354,7 @@ def test_nonfinite_rows_are_dropped_and_counted(client, frames, pipeline):
     body = _ok(r)
     want = pipeline.detect(f.points, score_threshold=LOW)
     assert body["points"] == {"received": len(f.points) + len(bad),
-                              "kept": want.voxels.points_in_range, "dropped_invalid": len(bad)}
+                              "kept": want.voxels.points_kept, "dropped_invalid": len(bad)}
     _same_detections(body["detections"], want, pipeline)
 
 

@@ -49,7 +49,7 @@ def test_detects_cars_in_a_real_frame(pipeline, cloud):
     assert (np.diff(det.scores) <= 0).all() and (det.scores >= pipeline.config.score_threshold).all()
     assert set(r.timings_ms) == {"voxelize", "vfe", "3dnet", "decode_nms", "total"}
     assert r.timings_ms["total"] >= r.timings_ms["vfe"] + r.timings_ms["3dnet"] > 0
-    assert r.voxels.points_received == len(cloud) and 0 < r.voxels.points_in_range < len(cloud)
+    assert r.voxels.points_received == len(cloud) and 0 < r.voxels.points_kept < len(cloud)
     cfg = pipeline.config
     inside = ((det.boxes[:, 0] >= cfg.x_range[0]) & (det.boxes[:, 0] < cfg.x_range[1])
               & (det.boxes[:, 1] >= cfg.y_range[0]) & (det.boxes[:, 1] < cfg.y_range[1]))

@@ -1,0 +1,61 @@
+"""`yolo3d serve`: the settings, the checks made before the port is bound, logging, and uvicorn
+with one worker (the model loaded here, first) or several (each loads its own)."""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+
+import uvicorn
+from pydantic import ValidationError
+
+from yolo3d.server.app import create_app, load_pipeline
+from yolo3d.server.bundle import load_bundle
+from yolo3d.server.pipeline import resolve_runtime
+from yolo3d.server.settings import Settings
+
+
+def serve(given: dict[str, object]) -> int:
+    """Serve until SIGTERM or SIGINT; -> the exit status. `given` holds the settings set on the
+    command line (field name -> value), which win over YOLO3D_* variables and the defaults.
+    ValueError, one line, for anything wrong that can be found before the port is bound."""
+    settings = _settings(given)
+    # Check the bundle before binding the port: a bad one is one clear line and exit 2.
+    bundle = load_bundle(settings.model)
+    resolve_runtime(settings.provider, settings.precision, bundle)  # cuda asked, none here: say so
+    logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s: %(message)s")
+    common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
+                  timeout_graceful_shutdown=30, timeout_keep_alive=5)
+    pipeline = None
+    if settings.workers == 1:
+        # Loaded before the port is bound, so that a bundle failing at load time (a graph's
+        # embedded config or role, onnxruntime refusing a file) is one line and exit 2 too.
+        pipeline = load_pipeline(settings)
+    print(f"yolo3d serve: {bundle.name} ({bundle.preset}, {bundle.hash}) on "
+          f"http://{settings.host}:{settings.port}", file=sys.stderr, flush=True)
+    # uvicorn drains in-flight requests on SIGTERM, then re-raises the signal; a drained
+    # shutdown is a clean exit, so the re-raised signal ends the process with status 0.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    if pipeline is not None:
+        uvicorn.run(create_app(settings, pipeline), **common)
+    else:
+        # Each worker process builds its own app, from the environment.
+        for key, value in given.items():
+            os.environ[f"YOLO3D_{key.upper()}"] = str(value)
+        uvicorn.run("yolo3d.server.app:create_app", factory=True, workers=settings.workers, **common)
+    return 0
+
+
+def _settings(given: dict[str, object]) -> Settings:
+    """Settings(**given), with pydantic's report of a bad value (several lines, a URL) made one
+    line that names where the value came from: `--port: ...` or `YOLO3D_PORT: ...`."""
+    try:
+        return Settings(**given)
+    except ValidationError as e:
+        problems = []
+        for err in e.errors():
+            name = str(err["loc"][0]) if err["loc"] else "settings"
+            where = f"--{name}" if name in given else f"YOLO3D_{name.upper()}"
+            problems.append(f"{where}: {err['msg']}, got {err['input']!r}")
+        raise ValueError("; ".join(problems)) from None
