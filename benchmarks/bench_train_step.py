@@ -27,11 +27,12 @@ sys.path.insert(0, str(REPO))
 from benchmarks.common import cpu_name, load_average  # noqa: E402
 from yolo3d.model.coding import make_anchors  # noqa: E402
 from yolo3d.model.config import get_config  # noqa: E402
-from yolo3d.model.train.dataset import KittiDataset, collate  # noqa: E402
 from yolo3d.model.networks import Yolo3D  # noqa: E402
+from yolo3d.model.predict import resolve_device  # noqa: E402
 from yolo3d.model.results import split_frame_ids  # noqa: E402
-from yolo3d.model.train.loop import (cpu_has_native_bf16, dtype_name, forward_dtype, grad_scaler,  # noqa: E402
-                         resolve_device, train_step)
+from yolo3d.model.train.dataset import KittiDataset, collate  # noqa: E402
+from yolo3d.model.train.loop import (cpu_has_native_bf16, dtype_name, forward_dtype,  # noqa: E402
+                                     grad_scaler, train_step)
 
 
 def main(argv: list[str] | None = None) -> int:

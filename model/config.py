@@ -7,8 +7,10 @@ shared, hashed and written into a bundle manifest (`to_dict` / `from_dict`) with
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 # The 3DNet layers of thesis Table 4.1: ("conv", kernel, filters) or ("pool",). The last 1x1 conv
@@ -201,6 +203,29 @@ class Config:
 
     def replace(self, **changes: Any) -> "Config":
         return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_layers(cls, preset: str, file: str | Path | None = None,
+                    train: dict[str, Any] | None = None, **changes: Any) -> "Config":
+        """A run's config, each layer over the one before: the named preset; a JSON file of
+        fields (its "train" fields over the preset's, the others untouched); `train` fields;
+        then top-level `changes` (e.g. seed). A file that is not JSON, or names an unknown
+        field, is a ValueError naming it."""
+        config = get_config(preset)
+        if file is not None:
+            text = Path(file).read_text()
+            try:
+                layer = json.loads(text)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{file}: not valid JSON ({e})") from None
+            if not isinstance(layer, dict):
+                raise ValueError(f"{file}: a config file holds one JSON object of fields")
+            base = config.to_dict()
+            merged_train = {**base["train"], **layer.pop("train", {})}
+            config = cls.from_dict({**base, **layer, "train": merged_train})
+        if train:
+            config = config.replace(train=dataclasses.replace(config.train, **train))
+        return config.replace(**changes) if changes else config
 
 
 def _narrow(layers: tuple[tuple, ...], divisor: int) -> tuple[tuple, ...]:

@@ -277,6 +277,8 @@ DEFAULT_IMAGE_SIZE = (1242, 375)
 
 @dataclass
 class FramePaths:
+    """The files of one frame of a KITTI-layout root (they need not exist)."""
+
     root: Path
     frame_id: str
     split: str = "training"
@@ -284,24 +286,25 @@ class FramePaths:
     def __post_init__(self) -> None:
         self.root = Path(self.root)
 
-    def _p(self, folder: str, ext: str) -> Path:
+    def _file(self, folder: str, ext: str) -> Path:
+        """ROOT/SPLIT/folder/FRAME.ext: where KITTI keeps each kind of file of a frame."""
         return self.root / self.split / folder / f"{self.frame_id}.{ext}"
 
     @property
     def velodyne(self) -> Path:
-        return self._p("velodyne", "bin")
+        return self._file("velodyne", "bin")
 
     @property
     def label(self) -> Path:
-        return self._p("label_2", "txt")
+        return self._file("label_2", "txt")
 
     @property
     def calib(self) -> Path:
-        return self._p("calib", "txt")
+        return self._file("calib", "txt")
 
     @property
     def image(self) -> Path:
-        return self._p("image_2", "png")
+        return self._file("image_2", "png")
 
     def image_size(self) -> tuple[int, int]:
         """(width, height) of image 2, or KITTI's usual size when the frame has no image."""

@@ -10,10 +10,18 @@ from __future__ import annotations
 import contextlib
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
 from yolo3d.model.config import Config
+
+
+def with_batch_index(coords: np.ndarray, b: int) -> np.ndarray:
+    """Voxel coords (V, 3) z, y, x -> (V, 4) int64 batch index b, z, y, x: the coords
+    `Yolo3D.forward` takes, the frames of a batch told apart by their first column."""
+    return np.concatenate([np.full((len(coords), 1), b, dtype=np.int64),
+                           coords.astype(np.int64)], axis=1)
 
 
 def full_precision(device_type: str) -> contextlib.AbstractContextManager:

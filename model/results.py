@@ -1,6 +1,7 @@
 """Detections -> KITTI result files: the one path from a detector's boxes to what `yolo3d eval`
-reads, shared by training-time validation (PyTorch), `yolo3d predict` and the benchmarks
-(onnxruntime). NumPy only: the detector is passed in as a function."""
+reads, shared by training-time validation (PyTorch), `yolo3d predict` (a checkpoint or a
+bundle), the server's camera-frame answer and the benchmarks (onnxruntime). NumPy only: the
+detector is passed in as a function."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -59,3 +60,12 @@ def write_results(out: Path, frame_ids: list[str], results: list[kitti.Labels]) 
     out.mkdir(parents=True, exist_ok=True)
     for fid, labels in zip(frame_ids, results):
         kitti.write_labels(out / f"{fid}.txt", labels)
+
+
+def predict_to_dir(detect: Detector, root: Path, frame_ids: list[str], out: Path, config: Config,
+                   crop_to_fov: bool = False, progress: bool = True) -> int:
+    """Run `detect` over frames of a KITTI-layout root and write one result file per frame
+    into `out`; returns the number of frames."""
+    _, results = predict_split(detect, root, frame_ids, config, crop_to_fov, progress)
+    write_results(out, frame_ids, results)
+    return len(frame_ids)

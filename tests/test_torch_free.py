@@ -9,8 +9,8 @@ from tests.conftest import REPO
 
 # Modules that are torch's side of the project (networks, training, export) and may import it.
 # Everything else under these packages is checked.
-TORCH_SIDE = tuple(f"yolo3d.{m}" for m in ("model.networks", "model.checkpoint", "model.train",
-                                            "export"))
+TORCH_SIDE = tuple(f"yolo3d.{m}" for m in ("model.networks", "model.checkpoint", "model.predict",
+                                            "model.train", "export"))
 
 BLOCKER = textwrap.dedent(
     """

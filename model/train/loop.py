@@ -1,7 +1,6 @@
-"""Training, validation and prediction with PyTorch.
+"""The training loop: per epoch, train on every batch, validate when due, save.
 
     yolo3d train --data DIR --preset fast --epochs N --out runs/NAME [--config F.json] [--resume]
-    yolo3d predict --checkpoint C --data DIR --split val --out DIR
 
 A run folder holds `last.pt` (every epoch), `best.pt` (best validation Car AP_3D moderate R40),
 `metrics.csv` (one row per epoch: mean loss terms, learning rate, validation APs), `steps.csv`
@@ -13,7 +12,6 @@ DistributedDataParallel (NCCL on CUDA, gloo on CPU); rank 0 validates and writes
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -28,19 +26,18 @@ import numpy as np
 import torch
 from torch import nn
 
-from yolo3d.model.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
-from yolo3d.model.coding import decode_candidates, decode_head, make_anchors
+from yolo3d.model.checkpoint import load_checkpoint, save_checkpoint
+from yolo3d.model.coding import decode_head, make_anchors
 from yolo3d.model.config import Config
-from yolo3d.model.train.dataset import KittiDataset, collate, with_batch_index
 from yolo3d.model.eval.evaluation import evaluate_labels
-from yolo3d.model.train.loss import yolo_loss
 from yolo3d.model.networks import Yolo3D
-from yolo3d.model.nms import select_detections
-from yolo3d.model.results import predict_split, split_frame_ids, write_results
+from yolo3d.model.predict import predict_frames, resolve_device
+from yolo3d.model.results import split_frame_ids
+from yolo3d.model.train.dataset import KittiDataset, collate
+from yolo3d.model.train.log import append_csv, drop_rows_after, format_epoch, plot_losses
+from yolo3d.model.train.loss import LOSS_TERMS, yolo_loss
 from yolo3d.model.train.targets import ignore_mask
-from yolo3d.model.voxelize import voxelize
 
-LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "total")
 # loss.png is redrawn after an epoch only if this long has passed since the last drawing (and
 # always after the last epoch of a run): drawing takes about half a second, as long as a whole
 # epoch of a small run.
@@ -74,27 +71,6 @@ def lr_at(step: int, total: int, config: Config) -> float:
         return t.lr * (0.1 + 0.9 * step / warm)
     progress = min(1.0, (step - warm) / max(1, total - warm))
     return t.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress)))
-
-
-def resolve_device(name: str | None, local_rank: int = 0) -> torch.device:
-    """--device as given, or cuda:local_rank when CUDA is available, else cpu. A device this
-    machine lacks is a ValueError that says so (the command line prints it as one line)."""
-    if name is None:
-        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise ValueError(f"--device {name!r}: not a device (cpu, cuda or cuda:N)") from None
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"--device {name}: CUDA is not available here (torch "
-                             f"{torch.__version__})")
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ValueError(f"--device {name}: this machine has {torch.cuda.device_count()} "
-                             "CUDA device(s)")
-    elif device.type != "cpu":
-        raise ValueError(f"--device {name}: only cpu and cuda are supported")
-    return device
 
 
 def forward_dtype(precision: str, device: torch.device) -> torch.dtype | None:
@@ -159,32 +135,6 @@ def batch_ignore(head: torch.Tensor, batch: dict, anchors: np.ndarray, config: C
     return torch.from_numpy(np.stack(out))
 
 
-@torch.no_grad()
-def predict_points(model: nn.Module, points: np.ndarray, anchors: np.ndarray, config: Config,
-                   device: torch.device, score_threshold: float):
-    """points (N, 4) -> nms.Detections, with the PyTorch model (eval mode)."""
-    vox = voxelize(points, config)
-    coords = with_batch_index(vox.coords, 0)
-    head = model(torch.from_numpy(vox.voxels).to(device),
-                 torch.from_numpy(vox.num_points.astype(np.int64)).to(device),
-                 torch.from_numpy(coords).to(device), 1)
-    # the same decoding and selection as the server's pipeline
-    boxes, objectness, probs = decode_candidates(head[0].float().cpu().numpy(), anchors, config,
-                                                 score_threshold)
-    return select_detections(boxes, objectness, probs, score_threshold, config.nms_iou)
-
-
-def predict_frames(model: nn.Module, root: Path, frame_ids: list[str], config: Config,
-                   device: torch.device, score_threshold: float, progress: bool = False):
-    """Run the model over frames -> (ground-truth Labels list, result Labels list). The points
-    are cropped to the camera's view as in training (config.train.crop_to_fov)."""
-    model.eval()
-    anchors = make_anchors(config)
-    return predict_split(
-        lambda points: predict_points(model, points, anchors, config, device, score_threshold),
-        Path(root), frame_ids, config, crop_to_fov=config.train.crop_to_fov, progress=progress)
-
-
 def validation_aps(gts, dts, config: Config) -> dict[str, float]:
     """Car AP_BEV and AP_3D (strict thresholds), R11 and R40, easy / moderate / hard."""
     result = evaluate_labels(gts, dts, classes=("Car",)).to_json()["ap"]["strict"]["Car"]
@@ -200,33 +150,6 @@ def _distributed() -> tuple[int, int, int]:
 
 def _param_checksum(model: nn.Module) -> float:
     return float(sum(p.detach().double().sum() for p in model.parameters()))
-
-
-def _plot_losses(steps_csv: Path, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with open(steps_csv) as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return
-    step = np.array([int(r["step"]) for r in rows])
-    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
-    for term in LOSS_TERMS:
-        y = np.array([float(r[term]) for r in rows])
-        k = max(1, len(y) // 50)  # a running mean keeps the curve readable
-        smooth = np.convolve(y, np.ones(k) / k, mode="valid")
-        ax.plot(step[k - 1:], smooth, label=term, lw=2 if term == "total" else 1)
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_ylabel("loss (per frame)")
-    ax.legend(ncol=4, fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
 
 
 @dataclass
@@ -301,8 +224,8 @@ def _start(config: Config, opts: RunOptions) -> _Run:
             config = config.replace(train=dataclasses.replace(config.train, **resumable))
         start_epoch, step, best, history = state["epoch"], state["step"], state["best"], state["history"]
         if is_main:  # an interrupted epoch logged steps the checkpoint never saw: they are redone
-            _drop_rows_after(out / "steps.csv", "step", step)
-            _drop_rows_after(out / "metrics.csv", "epoch", start_epoch)
+            drop_rows_after(out / "steps.csv", "step", step)
+            drop_rows_after(out / "metrics.csv", "epoch", start_epoch)
 
     torch.manual_seed(config.seed)
     train_ids = split_frame_ids(opts.data, "train")[: opts.max_train_frames]
@@ -382,7 +305,7 @@ def _train_epoch(run: _Run, epoch: int) -> dict:
         n_steps += 1
         run.step += 1
         if run.is_main:
-            _append_csv(run.out / "steps.csv", {"epoch": epoch + 1, "step": run.step, "lr": lr,
+            append_csv(run.out / "steps.csv", {"epoch": epoch + 1, "step": run.step, "lr": lr,
                                                 **values})
             bar.set_postfix({k: f"{values[k]:.3f}" for k in ("total", "coord", "obj", "noobj", "cls")})
     bar.close()
@@ -415,7 +338,7 @@ def _save(run: _Run, epoch: int, row: dict) -> None:
     """The row into metrics.csv and the history; last.pt, and best.pt when the validated
     AP_3D improved; the loss curve when due; the epoch's line."""
     run.history.append(row)
-    _append_csv(run.out / "metrics.csv", row)
+    append_csv(run.out / "metrics.csv", row)
     validated = "3d_R40_moderate" in row
     score = row.get("3d_R40_moderate", -1.0)
     args = (run.model, run.optimizer, run.scaler, run.config, epoch + 1, run.step)
@@ -425,67 +348,7 @@ def _save(run: _Run, epoch: int, row: dict) -> None:
         run.best = score
         save_checkpoint(run.out / "best.pt", *args, run.best, run.history, str(run.opts.data))
     if epoch + 1 == run.last_epoch or time.monotonic() - run.plotted_at >= PLOT_EVERY_S:
-        _plot_losses(run.out / "steps.csv", run.out / "loss.png")
+        plot_losses(run.out / "steps.csv", run.out / "loss.png")
         run.plotted_at = time.monotonic()
     if run.opts.progress:
         print(format_epoch(row), flush=True)
-
-
-def format_epoch(row: dict) -> str:
-    parts = [f"epoch {row['epoch']}", f"loss {row['total']:.4f}"]
-    parts += [f"{k} {row[k]:.4f}" for k in LOSS_TERMS[:-1]]
-    if "3d_R40_moderate" in row:
-        parts.append("Car AP_BEV R40 e/m/h " + "/".join(f"{row[f'bev_R40_{d}']:.2f}" for d in ("easy", "moderate", "hard")))
-        parts.append("AP_3D R40 e/m/h " + "/".join(f"{row[f'3d_R40_{d}']:.2f}" for d in ("easy", "moderate", "hard")))
-    return ", ".join(parts)
-
-
-def _drop_rows_after(path: Path, column: str, last: int) -> None:
-    """Keep only the rows of a CSV log whose `column` is at most `last`."""
-    if not path.exists():
-        return
-    with open(path) as f:
-        reader = csv.DictReader(f)
-        keys, rows = reader.fieldnames or [], list(reader)
-    kept = [r for r in rows if int(float(r[column])) <= last]
-    if len(kept) < len(rows):
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=keys)
-            w.writeheader()
-            w.writerows(kept)
-
-
-def _append_csv(path: Path, row: dict) -> None:
-    new = not path.exists()
-    if not new:
-        with open(path) as f:
-            header = next(csv.reader(f), [])
-        if header != list(row):
-            # Columns changed (validation columns appear on the first validated epoch): rewrite.
-            with open(path) as f:
-                rows = list(csv.DictReader(f))
-            keys = list(dict.fromkeys([*header, *row]))
-            with open(path, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=keys)
-                w.writeheader()
-                w.writerows(rows)
-                w.writerow(row)
-            return
-    with open(path, "a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            w.writeheader()
-        w.writerow(row)
-
-
-def predict_to_dir(checkpoint: Path, data: Path, split: str, out: Path,
-                   score_threshold: float | None = None, device: str | None = None,
-                   progress: bool = True) -> int:
-    """Write KITTI result files for a split with a checkpoint; returns the number of frames."""
-    dev = resolve_device(device)
-    model, config, _ = model_from_checkpoint(checkpoint, dev)
-    ids = split_frame_ids(data, split)
-    thr = config.eval_score_threshold if score_threshold is None else score_threshold
-    _, dts = predict_frames(model, data, ids, config, dev, thr, progress=progress)
-    write_results(out, ids, dts)
-    return len(ids)

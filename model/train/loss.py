@@ -20,6 +20,9 @@ from yolo3d.model.coding import BOX_CODE
 from yolo3d.model.config import Config
 
 
+# The terms `yolo_loss` returns, in the order the logs write them.
+LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "total")
+
 def split_head(head: torch.Tensor, config: Config) -> torch.Tensor:
     """head (B, A*(8+K), H, W) -> (B, H, W, A, 8+K): per anchor t_x..t_yaw, c, p_1..p_K."""
     b, _, h, w = head.shape

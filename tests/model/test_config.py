@@ -57,3 +57,26 @@ def test_training_numbers_out_of_range_are_refused(field, value):
     cfg = get_config("fast")
     with pytest.raises(ValueError, match=f"train.{field} = {value} is out of range"):
         cfg.replace(train=dataclasses.replace(cfg.train, **{field: value}))
+
+
+def test_layers_preset_file_flags(tmp_path):
+    """Each layer over the one before; a file's train fields merge into the preset's."""
+    f = tmp_path / "c.json"
+    f.write_text('{"max_voxels": 9000, "train": {"lr": 0.001, "precision": "fp32"}}')
+    c = Config.from_layers("fast", f, train={"precision": "mixed", "epochs": 3}, seed=7)
+    fast = get_config("fast")
+    assert (c.max_voxels, c.seed) == (9000, 7)
+    assert (c.train.lr, c.train.precision, c.train.epochs) == (0.001, "mixed", 3)
+    assert c.train.batch_size == fast.train.batch_size and c.voxel_size == fast.voxel_size
+    assert Config.from_layers("fast") == fast
+    f.write_text("{not json")
+    with pytest.raises(ValueError, match="c.json: not valid JSON"):
+        Config.from_layers("fast", f)
+    f.write_text('{"max_voxel": 1}')
+    with pytest.raises(ValueError, match="unknown config keys"):
+        Config.from_layers("fast", f)
+    f.write_text("[1, 2]")
+    with pytest.raises(ValueError, match="one JSON object"):
+        Config.from_layers("fast", f)
+    with pytest.raises(ValueError, match="unknown preset"):
+        Config.from_layers("huge")

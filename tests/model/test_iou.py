@@ -7,10 +7,10 @@ from shapely.geometry import Polygon, box as shapely_box
 
 from yolo3d.model import geometry
 from yolo3d.model.iou import (bev_iou_camera, bev_iou_lidar, camera_boxes, camera_to_bev,
-                       intersection_over_first_2d, intersection_over_first_2d_pairs, iou_2d,
-                       iou_2d_pairs, iou_3d_camera, iou_3d_camera_pairs, iou_3d_lidar,
-                       rect_corners, rect_intersection_area, rect_intersection_area_pairs,
-                       rect_iou, rect_iou_pairs)
+                              intersection_over_first_2d, intersection_over_first_2d_pairs, iou_2d,
+                              iou_2d_pairs, iou_3d_camera, iou_3d_camera_pairs, iou_3d_lidar,
+                              rect_corners, rect_intersection_area, rect_intersection_area_pairs,
+                              rect_iou, rect_iou_pairs)
 
 
 def _random_rects(rng, n, spread=3.0):

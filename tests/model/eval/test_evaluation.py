@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from yolo3d.model import geometry
 from tests.model.eval.frames import dontcare, frame, obj, perfect_frames
+from yolo3d.model import geometry
 from yolo3d.model.eval.evaluation import (CLASSES, DIFFICULTIES, METRICS, MIN_OVERLAP, SETS,
                                           EvalResult, evaluate, evaluate_labels)
 from yolo3d.model.kitti import Labels, format_labels, parse_labels, read_labels

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from tests.model.eval.frames import frame, obj, perfect_frames
-from yolo3d.model.eval.evaluation import CLASSES, evaluate, evaluate_labels
+from yolo3d.model.eval.evaluation import CLASSES, evaluate_labels
 from yolo3d.model.eval.report import format_table, plot_pr_curves
 
 
@@ -21,14 +21,10 @@ def test_format_table_and_plots(tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
 
 
-def test_not_evaluated_reads_n_a(kitti_root, tmp_path):
+def test_not_evaluated_reads_n_a():
     """A class without detections is "n/a" in the table, not 0: the devkit did not evaluate it."""
-    src = kitti_root / "training" / "label_2"
-    pred = tmp_path / "pred"
-    pred.mkdir()
-    for p in src.glob("*.txt"):
-        (pred / p.name).write_text("")
-    text = format_table(evaluate(src, pred))
+    gt, _ = perfect_frames(5)
+    text = format_table(evaluate_labels(gt, [frame() for _ in gt]))
     for cls in CLASSES:
         assert f"{cls} AP@" in text
     assert "0.0000" not in text and "n/a" in text

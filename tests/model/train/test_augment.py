@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import SAMPLE_IDS
-from yolo3d.model import augment as aug
 from yolo3d.model import geometry as g
 from yolo3d.model import kitti
+from yolo3d.model.train import augment as aug
 
 
 def _real(root, fid):

@@ -16,11 +16,11 @@ import torch
 
 from tests.conftest import REPO
 from yolo3d.model import kitti
-from yolo3d.model.train.loop import loop as train_module
 from yolo3d.model.checkpoint import load_checkpoint, model_from_checkpoint
 from yolo3d.model.config import get_config
+from yolo3d.model.synth.dataset import generate_dataset
+from yolo3d.model.train import loop as train_module
 from yolo3d.model.train.dataset import KittiDataset, collate, load_frame
-from yolo3d.model.synthetic import generate_dataset
 from yolo3d.model.train.loop import RunOptions, cpu_has_native_bf16, forward_dtype, lr_at, train
 
 
@@ -121,8 +121,8 @@ def test_resume_continues_exactly(tiny_data, tmp_path):
 def test_the_loss_curve_is_drawn_at_most_every_plot_interval_and_after_the_last_epoch(
         tiny_data, tmp_path, monkeypatch):
     drawn = []
-    plot = train_module._plot_losses
-    monkeypatch.setattr(train_module, "_plot_losses",
+    plot = train_module.plot_losses
+    monkeypatch.setattr(train_module, "plot_losses",
                         lambda steps, out: (drawn.append(sum(1 for _ in open(steps)) - 1),
                                             plot(steps, out)))
     monkeypatch.setattr(train_module, "PLOT_EVERY_S", 3600.0)
