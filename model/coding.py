@@ -2,7 +2,8 @@
 
 One anchor set sits at the centre of every output cell: for each class (config order) the two
 yaws (config.anchor_yaws), so B = K * len(anchor_yaws) anchors per cell. The head's channels
-are B blocks of (t_x, t_y, t_z, t_w, t_l, t_h, t_yaw, c, p_1..p_K).
+are B blocks of (t_x, t_y, t_z, t_w, t_l, t_h, t_yaw, c, p_1..p_K, d_1..d_D), D =
+config.direction_bins (0 or 2).
 
 Coding, with d_a = sqrt(l_a^2 + w_a^2):
     x = t_x d_a + x_a      y = t_y d_a + y_a      z = t_z h_a + z_a
@@ -10,7 +11,8 @@ Coding, with d_a = sqrt(l_a^2 + w_a^2):
 The yaw offset is regressed directly (not its sine), wrapped to [-pi/2, pi/2): a box and the
 same box turned by pi are one box for every overlap the detector is judged by, and the
 wrap keeps the regression target small and continuous. The heading's direction is therefore
-only known modulo pi.
+only known modulo pi, unless the head has two direction bins: d_1 (the box faces yaw) against
+d_2 (it faces yaw + pi), a classification that the wrap leaves easy to learn.
 """
 from __future__ import annotations
 
@@ -71,6 +73,21 @@ def encode(boxes: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     return t
 
 
+def direction_bin(yaw: np.ndarray, anchor_yaw: np.ndarray) -> np.ndarray:
+    """Boxes' yaws (...), their anchors' yaws (...) -> (...) int64: 0 where the box faces the
+    yaw `decode` gives it (anchor yaw + the wrapped offset), 1 where it faces the opposite way."""
+    offset = wrap_angle(np.asarray(yaw, dtype=np.float64) - anchor_yaw, 2 * np.pi, -np.pi / 2)
+    return (offset >= np.pi / 2).astype(np.int64)
+
+
+def apply_direction(boxes: np.ndarray, bins: np.ndarray) -> np.ndarray:
+    """Decoded boxes (..., 7), their direction bins (...) -> the boxes turned by pi where the bin
+    is 1; yaw wrapped to [-pi, pi)."""
+    boxes = np.array(boxes, dtype=np.float64)
+    boxes[..., 6] = wrap_angle(boxes[..., 6] + np.pi * np.asarray(bins))
+    return boxes
+
+
 def decode(t: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     """targets (..., 7), anchors (..., 7) -> LiDAR boxes (..., 7); yaw wrapped to [-pi, pi)."""
     t = np.asarray(t, dtype=np.float64)
@@ -88,27 +105,39 @@ def decode(t: np.ndarray, anchors: np.ndarray) -> np.ndarray:
 
 
 def _per_anchor(head: np.ndarray, config: Config) -> np.ndarray:
-    """One frame's head (A*(8+K), H, W) -> (H, W, A, 8+K) float64, anchors in make_anchors' order."""
+    """One frame's head (A*(8+K+D), H, W) -> (H, W, A, 8+K+D) float64, anchors in
+    make_anchors' order."""
     a = config.num_anchors_per_cell
-    k = len(config.classes)
     _, h, w = head.shape
-    return np.asarray(head, dtype=np.float64).reshape(a, 8 + k, h, w).transpose(2, 3, 0, 1)
+    return (np.asarray(head, dtype=np.float64).reshape(a, config.anchor_channels, h, w)
+            .transpose(2, 3, 0, 1))
 
 
-def _confidences(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-anchor rows (..., 8+K) -> (objectness (...), class probabilities (..., K))."""
+def _confidences(x: np.ndarray, config: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Per-anchor rows (..., 8+K+D) -> (objectness (...), class probabilities (..., K))."""
     objectness = 1.0 / (1.0 + np.exp(-x[..., BOX_CODE]))
-    logits = x[..., BOX_CODE + 1:]
+    logits = x[..., BOX_CODE + 1:BOX_CODE + 1 + len(config.classes)]
     e = np.exp(logits - logits.max(axis=-1, keepdims=True))
     return objectness, e / e.sum(axis=-1, keepdims=True)
 
 
+def _boxes(x: np.ndarray, anchors: np.ndarray, config: Config) -> np.ndarray:
+    """Per-anchor rows (..., 8+K+D) and their anchors (..., 7) -> LiDAR boxes (..., 7), each
+    turned to face the way its direction bins say (when the head has them)."""
+    boxes = decode(x[..., :BOX_CODE], anchors)
+    if config.direction_bins:
+        d = x[..., BOX_CODE + 1 + len(config.classes):]
+        boxes = apply_direction(boxes, np.argmax(d, axis=-1))
+    return boxes
+
+
 def decode_head(head: np.ndarray, anchors: np.ndarray, config: Config):
-    """One frame's head (A*(8+K), H, W) as NumPy -> (boxes (H, W, A, 7), objectness (H, W, A),
-    class probabilities (H, W, A, K)): every predictor, as training's ignore mask needs them."""
+    """One frame's head (A*(8+K+D), H, W) as NumPy -> (boxes (H, W, A, 7), objectness
+    (H, W, A), class probabilities (H, W, A, K)): every predictor, as training's ignore mask
+    needs them."""
     x = _per_anchor(head, config)
-    objectness, probs = _confidences(x)
-    return decode(x[..., :BOX_CODE], anchors), objectness, probs
+    objectness, probs = _confidences(x, config)
+    return _boxes(x, anchors, config), objectness, probs
 
 
 def decode_candidates(head: np.ndarray, anchors: np.ndarray, config: Config,
@@ -120,8 +149,8 @@ def decode_candidates(head: np.ndarray, anchors: np.ndarray, config: Config,
     Serving needs the boxes of a few dozen predictors out of thousands; scoring first and
     decoding the survivors skips the exp/log work of the rest. The same values as decode_head
     for those predictors."""
-    x = _per_anchor(head, config).reshape(-1, 8 + len(config.classes))
-    objectness, probs = _confidences(x)
+    x = _per_anchor(head, config).reshape(-1, config.anchor_channels)
+    objectness, probs = _confidences(x, config)
     keep = np.flatnonzero(objectness * probs.max(axis=1) >= score_threshold)
-    boxes = decode(x[keep, :BOX_CODE], anchors.reshape(-1, 7)[keep])
+    boxes = _boxes(x[keep], anchors.reshape(-1, 7)[keep], config)
     return boxes, objectness[keep], probs[keep]

@@ -66,6 +66,21 @@ class TrainConfig:
     scale: tuple[float, float] = (0.95, 1.05)
     object_shift: float = 0.25  # m, std of the per-object xy jitter
     object_rotation: float = math.pi / 20  # per-object rotation uniform in [-r, r]
+    # Ground-truth sampling (model/train/gt_database.py, docs/training.md): objects of a
+    # database pasted into each training frame before augmentation.
+    gt_paste: tuple[int, ...] = ()  # objects to try per class of Config.classes; () or 0s: off
+    gt_min_points: int = 5  # a pasted object keeps at least this many LiDAR points
+    # The ground under a pasted object: this percentile of z over a ring this wide around its
+    # footprint, from at least this many points (else it keeps its own height). On the 92 real
+    # frames the 20th percentile of a 1 m ring lies a median 6 cm from the labelled bottoms.
+    gt_ground_margin: float = 1.0  # m
+    gt_ground_percentile: float = 20.0
+    gt_ground_min_points: int = 10
+    # A place whose ground is further than this from the object's own bottom is refused: there
+    # the ring is mostly a wall or a hedge, not ground (a fifth of the candidates on those
+    # frames would rise above 0.5 m, and only 2 % sink that far).
+    gt_max_ground_shift: float = 0.5  # m
+    gt_occlusion: bool = True  # drop points a pasted object hides from the sensor
 
 
 @dataclass(frozen=True)
@@ -89,9 +104,13 @@ class Config:
     classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
     anchors: tuple[Anchor, ...] = DEFAULT_ANCHORS
     anchor_yaws: tuple[float, ...] = (0.0, math.pi / 2)
+    # Heading bins per anchor: 0, the yaw is known modulo pi (the thesis); 2, two more head
+    # channels per anchor say whether the box faces the regressed yaw or its opposite.
+    direction_bins: int = 0
     # Loss (docs/design.md §4).
     lambda_coord: float = 5.0
     lambda_noobj: float = 0.5
+    lambda_direction: float = 1.0
     ignore_iou: float = 0.6
     # Inference (docs/design.md §5).
     score_threshold: float = 0.5
@@ -110,6 +129,9 @@ class Config:
                 raise ValueError(f"{name} must be (min, max) with max > min, got {(lo, hi)}")
         if any(v <= 0 for v in self.voxel_size):
             raise ValueError(f"voxel_size must be positive, got {self.voxel_size}")
+        if self.direction_bins not in (0, 2):
+            raise ValueError(f"direction_bins must be 0 (yaw modulo pi) or 2, got "
+                             f"{self.direction_bins}")
         grid = self.grid_size
         for axis, n, size in zip("xyz", grid, self.voxel_size):
             rng = getattr(self, f"{axis}_range")
@@ -130,6 +152,14 @@ class Config:
                 raise ValueError(f"train.{name} = {getattr(t, name)} is out of range (epochs, "
                                  "batch_size, val_every >= 1; lr, grad_clip > 0; weight_decay, "
                                  "workers >= 0; 0 <= warmup_fraction < 1)")
+        if t.gt_paste and (len(t.gt_paste) != len(self.classes) or min(t.gt_paste) < 0):
+            raise ValueError(f"train.gt_paste = {t.gt_paste} must be empty or one count >= 0 per "
+                             f"class of {self.classes}")
+        if (t.gt_min_points < 1 or t.gt_ground_margin <= 0 or t.gt_ground_min_points < 1
+                or not 0 <= t.gt_ground_percentile <= 100 or t.gt_max_ground_shift < 0):
+            raise ValueError("train.gt_min_points, gt_ground_min_points must be >= 1, "
+                             "gt_ground_margin > 0, gt_max_ground_shift >= 0 and "
+                             "0 <= gt_ground_percentile <= 100")
         if self.train.precision not in TRAIN_PRECISIONS:
             raise ValueError(f"train.precision must be one of {', '.join(TRAIN_PRECISIONS)}, "
                              f"got {self.train.precision!r}")
@@ -164,9 +194,14 @@ class Config:
         return len(self.classes) * len(self.anchor_yaws)
 
     @property
+    def anchor_channels(self) -> int:
+        """8 + K + D per anchor: t_x, t_y, t_z, t_w, t_l, t_h, t_yaw, c, p_1..p_K, d_1..d_D."""
+        return 8 + len(self.classes) + self.direction_bins
+
+    @property
     def head_channels(self) -> int:
-        """B * (8 + K): per anchor t_x, t_y, t_z, t_w, t_l, t_h, t_yaw, c, p_1..p_K."""
-        return self.num_anchors_per_cell * (8 + len(self.classes))
+        """B * (8 + K + D): the anchors' channels, anchor after anchor."""
+        return self.num_anchors_per_cell * self.anchor_channels
 
     def anchor_for(self, cls: str) -> Anchor:
         for a in self.anchors:
@@ -196,6 +231,7 @@ class Config:
         if "train" in kw and not isinstance(kw["train"], TrainConfig):
             t = dict(kw["train"])
             t["scale"] = tuple(t.get("scale", TrainConfig.scale))
+            t["gt_paste"] = tuple(t.get("gt_paste", TrainConfig.gt_paste))  # JSON gives a list
             kw["train"] = TrainConfig(**t)
         if "anchors" in kw:
             kw["anchors"] = tuple(a if isinstance(a, Anchor) else Anchor(**a) for a in kw["anchors"])
@@ -223,8 +259,9 @@ class Config:
             base = config.to_dict()
             merged_train = {**base["train"], **layer.pop("train", {})}
             config = cls.from_dict({**base, **layer, "train": merged_train})
-        if train:
-            config = config.replace(train=dataclasses.replace(config.train, **train))
+        if train:  # through from_dict, which makes JSON's lists the tuples the fields hold
+            base = config.to_dict()
+            config = cls.from_dict({**base, "train": {**base["train"], **train}})
         return config.replace(**changes) if changes else config
 
 

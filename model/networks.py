@@ -156,8 +156,7 @@ class ThreeDNet(nn.Module):
         # Start every objectness at 1 %: with thousands of empty predictors per object, an
         # initial 50 % would make the no-object term swamp the first steps (as in RetinaNet).
         with torch.no_grad():
-            per_anchor = 8 + len(config.classes)
-            self.head.bias[7::per_anchor].fill_(-math.log(9.0))
+            self.head.bias[7::config.anchor_channels].fill_(-math.log(9.0))
 
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
         """grid (B, C*D, H, W) -> head (B, B_a*(8+K), H/s, W/s) float32."""

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 from tests.conftest import REPO
 
@@ -59,3 +60,24 @@ def test_a_device_this_machine_lacks_is_one_line(tmp_path):
                     "--device", device, "--epochs", "1", "--quiet")
         assert r.returncode == 2 and says in r.stderr, r.stderr
         assert "Traceback" not in r.stderr
+
+
+def test_several_data_sets_reach_the_run(monkeypatch, tmp_path):
+    """--data / --train-split / --val-data / --val-split repeat, --mix takes one weight each."""
+    from yolo3d.cli import main
+    from yolo3d.model.train import loop
+
+    seen = {}
+    monkeypatch.setattr(loop, "train", lambda config, opts: seen.update(opts=opts))
+    assert main(["train", "--data", "synth", "--data", "real", "--train-split", "train",
+                 "--train-split", "folds/fold0/train.txt", "--mix", "0.5", "0.5",
+                 "--val-data", "real", "--val-split", "folds/fold0/val.txt",
+                 "--init", "first.pt", "--out", str(tmp_path / "o")]) == 0
+    opts = seen["opts"]
+    assert opts.data_roots == [Path("synth"), Path("real")]
+    assert opts.train_split == ["train", "folds/fold0/train.txt"] and opts.mix == [0.5, 0.5]
+    assert opts.val_data == [Path("real")] and opts.val_split == ["folds/fold0/val.txt"]
+    assert opts.init == Path("first.pt")
+    main(["train", "--data", "one", "--out", str(tmp_path / "o")])
+    assert (seen["opts"].data_roots, seen["opts"].train_split, seen["opts"].mix) == \
+        ([Path("one")], "train", None)

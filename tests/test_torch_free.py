@@ -9,8 +9,9 @@ from tests.conftest import REPO
 
 # Modules that are torch's side of the project (networks, training, export) and may import it.
 # Everything else under these packages is checked.
-TORCH_SIDE = tuple(f"yolo3d.{m}" for m in ("model.networks", "model.checkpoint", "model.predict",
-                                            "model.train", "export"))
+TORCH_SIDE = tuple(f"yolo3d.{m}" for m in (
+    "model.networks", "model.checkpoint", "model.predict", "model.train.dataset",
+    "model.train.log", "model.train.loop", "model.train.loss", "model.train.sampler", "export"))
 
 BLOCKER = textwrap.dedent(
     """
@@ -60,7 +61,9 @@ def test_core_server_client_import_without_torch():
     assert r.returncode == 0, r.stderr
     checked = r.stdout.split()
     for must in ("model.config", "model.kitti", "model.geometry", "model.pictures",
-                 "model.eval.evaluation", "server",
+                 "model.eval.evaluation", "model.train.augment", "model.train.targets",
+                 "model.train.splits", "model.train.frames", "model.train.gt_database",
+                 "server",
                  "server.app", "client", "client.sdk", "cli"):
         assert "yolo3d." + must in checked
 

@@ -18,6 +18,24 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _gt_database(args: argparse.Namespace) -> int:
+    import time
+
+    from yolo3d.model.config import get_config
+    from yolo3d.model.results import split_frame_ids
+    from yolo3d.model.train.gt_database import build_database
+
+    config = get_config(args.preset)
+    ids = split_frame_ids(Path(args.data), args.split)
+    start = time.perf_counter()
+    database = build_database(Path(args.data), ids, config)
+    database.save(Path(args.out))
+    print(database.describe(config.train.gt_min_points))
+    print(f"{len(database)} objects from {len(ids)} frames in {time.perf_counter() - start:.1f} s; "
+          f"wrote {args.out}")
+    return 0
+
+
 def _show(args: argparse.Namespace) -> int:
     from yolo3d.model.pictures import render_frame
 
@@ -57,6 +75,20 @@ def _model_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _split(args: argparse.Namespace) -> int:
+    from yolo3d.model.train.splits import (format_folds, grouped_folds, read_drives,
+                                           root_frame_ids, write_folds)
+
+    root = Path(args.data)
+    groups = read_drives(Path(args.drives) if args.drives else root / "drives.txt")
+    folds = grouped_folds(root_frame_ids(root), groups, args.folds, args.seed)
+    table = format_folds(root, folds, groups)  # reads every label before anything is written
+    write_folds(Path(args.out), folds)
+    print(table)
+    print(f"wrote {args.out}/fold0..{len(folds) - 1}/{{train,val}}.txt")
+    return 0
+
+
 def _train_config(args: argparse.Namespace):
     """The preset, then a JSON config file, then the command line's explicit overrides ->
     (config, the train fields the command line set)."""
@@ -74,8 +106,12 @@ def _train(args: argparse.Namespace) -> int:
     from yolo3d.model.train.loop import RunOptions, train
 
     config, overrides = _train_config(args)
-    opts = RunOptions(data=Path(args.data), out=Path(args.out), resume=args.resume,
-                      val_data=Path(args.val_data) if args.val_data else None,
+    opts = RunOptions(data=[Path(d) for d in args.data], out=Path(args.out), resume=args.resume,
+                      val_data=[Path(d) for d in args.val_data] if args.val_data else None,
+                      mix=args.mix, train_split=args.train_split or "train",
+                      val_split=args.val_split or "val",
+                      init=Path(args.init) if args.init else None,
+                      gt_database=Path(args.gt_database) if args.gt_database else None,
                       device=args.device, max_train_frames=args.max_train_frames,
                       max_val_frames=args.max_val_frames, steps_per_epoch=args.steps_per_epoch,
                       stop_after=args.stop_after_epochs,
@@ -150,6 +186,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of frames listed in ImageSets/val.txt (default 0.5, as KITTI's split)")
     p.set_defaults(func=_synth)
 
+    p = sub.add_parser("gt-database", help="collect the labelled objects of a split, with their "
+                                           "points, for ground-truth sampling in training")
+    p.add_argument("--data", required=True, help="KITTI-layout root (holding training/)")
+    p.add_argument("--split", required=True,
+                   help="the frames: an ImageSets name (train) or a list file; give the "
+                        "training split only, so no validation object is pasted into training")
+    p.add_argument("--out", required=True, help="the database to write, FILE.npz")
+    p.add_argument("--preset", default="fast",
+                   help="the config whose classes and label rules apply (default fast)")
+    p.set_defaults(func=_gt_database)
+
     p = sub.add_parser("show", help="render a frame as a bird's-eye-view PNG (and the camera view)")
     p.add_argument("--data", required=True, help="KITTI-layout root (holding training/)")
     p.add_argument("--frame", required=True, help="frame id, e.g. 000001")
@@ -173,10 +220,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("train", help="train the detector on a KITTI-layout data set")
-    p.add_argument("--data", required=True, help="KITTI-layout root with ImageSets/train.txt, val.txt")
+    p.add_argument("--data", required=True, action="append",
+                   help="KITTI-layout root with ImageSets/train.txt, val.txt; repeat it to train "
+                        "on several at once")
+    p.add_argument("--mix", type=float, nargs="+", default=None,
+                   help="sampling weight of each --data, e.g. --mix 0.5 0.5: each gets that share "
+                        "of every epoch (default: in proportion to their frames)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, metrics, loss curve)")
-    p.add_argument("--val-data", default=None,
-                   help="validate on this KITTI-layout root's ImageSets/val.txt (default: --data's)")
+    p.add_argument("--val-data", default=None, action="append",
+                   help="validate on this KITTI-layout root (default: the first --data); repeat "
+                        "it to validate on several, the first deciding best.pt")
+    for flag, roots, default in (("--train-split", "--data", "train"),
+                                 ("--val-split", "--val-data", "val")):
+        p.add_argument(flag, action="append", default=None,
+                       help=f"the frames of each {roots}: an ImageSets name or a list file (once "
+                            f"for all, or once per {roots}; default {default})")
+    p.add_argument("--init", default=None,
+                   help="start from this checkpoint's weights, with a new optimiser and schedule "
+                        "(fine-tuning); ignored when --resume continues the run")
+    p.add_argument("--gt-database", help="paste its objects into the training frames "
+                                          "(yolo3d gt-database; counts: train.gt_paste)")
     p.add_argument("--preset", default="fast", help="paper or fast (default fast)")
     p.add_argument("--config", default=None,
                    help="JSON file of config fields overriding the preset (train.* nested under 'train')")
@@ -245,6 +308,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("model-info", help="parameters and multiply-accumulates per layer")
     p.add_argument("--preset", default="fast", help="paper or fast (default fast)")
     p.set_defaults(func=_model_info)
+
+    p = sub.add_parser("split", help="k train/val folds of a KITTI-layout root, split by drive")
+    p.add_argument("--data", required=True, help="KITTI-layout root (its ImageSets/trainval.txt, "
+                                                 "else every velodyne frame)")
+    p.add_argument("--drives", default=None,
+                   help="frame id -> raw drive file (default: ROOT/drives.txt)")
+    p.add_argument("--folds", type=int, default=5, help="number of folds (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="orders drives of equal size (default 0)")
+    p.add_argument("--out", required=True, help="folder for fold{i}/train.txt and val.txt")
+    p.set_defaults(func=_split)
     return parser
 
 

@@ -13,7 +13,7 @@ from yolo3d.model.train.loss import LOSS_TERMS
 def format_epoch(row: dict) -> str:
     """A metrics.csv row -> the line printed after its epoch."""
     parts = [f"epoch {row['epoch']}", f"loss {row['total']:.4f}"]
-    parts += [f"{k} {row[k]:.4f}" for k in LOSS_TERMS[:-1]]
+    parts += [f"{k} {row[k]:.4f}" for k in LOSS_TERMS[:-1] if k in row]
     if "3d_R40_moderate" in row:
         parts.append("Car AP_BEV R40 e/m/h " + "/".join(f"{row[f'bev_R40_{d}']:.2f}" for d in ("easy", "moderate", "hard")))
         parts.append("AP_3D R40 e/m/h " + "/".join(f"{row[f'3d_R40_{d}']:.2f}" for d in ("easy", "moderate", "hard")))
@@ -73,7 +73,7 @@ def plot_losses(steps_csv: Path, out: Path) -> None:
         return
     step = np.array([int(r["step"]) for r in rows])
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
-    for term in LOSS_TERMS:
+    for term in (k for k in LOSS_TERMS if k in rows[0]):
         y = np.array([float(r[term]) for r in rows])
         k = max(1, len(y) // 50)  # a running mean keeps the curve readable
         smooth = np.convolve(y, np.ones(k) / k, mode="valid")

@@ -19,6 +19,7 @@ import os
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,8 +35,10 @@ from yolo3d.model.networks import Yolo3D
 from yolo3d.model.predict import predict_frames, resolve_device
 from yolo3d.model.results import split_frame_ids
 from yolo3d.model.train.dataset import KittiDataset, collate
+from yolo3d.model.train.gt_database import Database, load_database
 from yolo3d.model.train.log import append_csv, drop_rows_after, format_epoch, plot_losses
-from yolo3d.model.train.loss import LOSS_TERMS, yolo_loss
+from yolo3d.model.train.loss import loss_terms, yolo_loss
+from yolo3d.model.train.sampler import MixedSampler
 from yolo3d.model.train.targets import ignore_mask
 
 # loss.png is redrawn after an epoch only if this long has passed since the last drawing (and
@@ -48,11 +51,20 @@ VAL_KEYS = tuple(f"{m}_{r}_{d}" for m in ("bev", "3d") for r in ("R11", "R40")
 
 @dataclass
 class RunOptions:
-    """What a run does beyond the config: where, on what, how long."""
+    """What a run does beyond the config: where, on what, how long.
 
-    data: Path
+    data: one KITTI-layout root, or several trained on together; train_split names the frames
+    of each (one ImageSets name or list file for all, or one per root), mix the share of every
+    epoch each root gets (default: in proportion to its frames, i.e. plain concatenation).
+    val_data: the roots validated on after each due epoch, each with its val_split (default:
+    the first data root's "val"); the first one's AP decides best.pt, the others are logged as
+    "NAME/3d_R40_moderate" and so on. init: start from this checkpoint's weights with a new
+    optimiser and schedule (ignored when --resume finds the run's own last.pt). gt_database:
+    objects to paste into the training frames of every root (train.gt_paste says how many)."""
+
+    data: Path | Sequence[Path]
     out: Path
-    val_data: Path | None = None  # validate on this root's val split instead of data's
+    val_data: Path | Sequence[Path] | None = None
     resume: bool = False
     device: str | None = None  # default: cuda when available, else cpu
     max_train_frames: int | None = None
@@ -61,6 +73,63 @@ class RunOptions:
     stop_after: int | None = None  # epochs to run in this invocation; --resume continues
     progress: bool = True
     extra: dict = field(default_factory=dict)
+    mix: Sequence[float] | None = None
+    train_split: str | Path | Sequence[str | Path] = "train"
+    val_split: str | Path | Sequence[str | Path] = "val"
+    init: Path | None = None
+    gt_database: Path | None = None
+
+    @property
+    def data_roots(self) -> list[Path]:
+        return _paths(self.data)
+
+    @property
+    def data_description(self) -> str:
+        """What the checkpoint (and so the bundle's manifest) records as the training data."""
+        return ", ".join(str(r) for r in self.data_roots)
+
+
+@dataclass(frozen=True)
+class ValSet:
+    """One validation source: its frames, and the prefix of its columns in metrics.csv ("" for
+    the first, whose columns keep their plain names)."""
+
+    label: str
+    root: Path
+    frame_ids: list[str]
+
+
+def _paths(value: Path | Sequence[Path] | None) -> list[Path]:
+    if value is None:
+        return []
+    if isinstance(value, (str, Path)):
+        return [Path(value)]
+    return [Path(v) for v in value]
+
+
+def _per_root(value, n: int, what: str) -> list:
+    """One value for all n roots, or one per root."""
+    values = [value] if isinstance(value, (str, Path)) else list(value)
+    if len(values) == 1:
+        return values * n
+    if len(values) != n:
+        raise ValueError(f"{len(values)} {what} values for {n} data roots: give one for all, "
+                         "or one per root")
+    return values
+
+
+def validation_sets(opts: RunOptions) -> list[ValSet]:
+    """The val sources of a run, labelled by their folder's name (made unique)."""
+    roots = _paths(opts.val_data) or opts.data_roots[:1]
+    sets, seen = [], set()
+    for i, (root, split) in enumerate(zip(roots, _per_root(opts.val_split, len(roots),
+                                                           "--val-split"))):
+        label = "" if i == 0 else root.name or f"val{i}"
+        while label in seen:
+            label += f"#{i}"
+        seen.add(label)
+        sets.append(ValSet(label, root, split_frame_ids(root, split)[: opts.max_val_frames]))
+    return sets
 
 
 def lr_at(step: int, total: int, config: Config) -> float:
@@ -104,7 +173,7 @@ def train_step(net: nn.Module, optimizer, scaler, batch: dict, anchors: np.ndarr
                    batch["coords"].to(device), batch["batch_size"])
     ignore = batch_ignore(head, batch, anchors, config).to(device)
     terms = yolo_loss(head.float(), batch["obj"].to(device), batch["box"].to(device),
-                      batch["cls"].to(device), ignore, config)
+                      batch["cls"].to(device), ignore, config, batch["direction"].to(device))
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(terms["total"]).backward()
     scaler.unscale_(optimizer)
@@ -168,10 +237,10 @@ class _Run:
     optimizer: torch.optim.Optimizer
     scaler: torch.amp.GradScaler
     amp_dtype: torch.dtype | None
-    dataset: KittiDataset
+    datasets: list[KittiDataset]  # one per data root
+    mix: MixedSampler | None  # several roots, or a mix given; else torch's samplers
     anchors: np.ndarray
-    val_root: Path
-    val_ids: list[str]
+    val_sets: list[ValSet]
     steps_per_epoch: int
     total_steps: int
     start_epoch: int
@@ -228,10 +297,18 @@ def _start(config: Config, opts: RunOptions) -> _Run:
             drop_rows_after(out / "metrics.csv", "epoch", start_epoch)
 
     torch.manual_seed(config.seed)
-    train_ids = split_frame_ids(opts.data, "train")[: opts.max_train_frames]
-    val_root = Path(opts.val_data or opts.data)
-    val_ids = split_frame_ids(val_root, "val")[: opts.max_val_frames]
-    dataset = KittiDataset(opts.data, train_ids, config, train=True)
+    roots = opts.data_roots
+    database = _gt_database(opts.gt_database, config) if opts.gt_database is not None else None
+    datasets = [KittiDataset(root, split_frame_ids(root, split)[: opts.max_train_frames], config,
+                             train=True, source=i, database=database)
+                for i, (root, split) in enumerate(zip(roots, _per_root(
+                    opts.train_split, len(roots), "--train-split")))]
+    sizes = [len(d) for d in datasets]
+    mix = None
+    if opts.mix is not None or len(datasets) > 1:  # no mix given: in proportion to the frames
+        weights = sizes if opts.mix is None else _per_root(opts.mix, len(roots), "--mix")
+        mix = MixedSampler(sizes, weights, config.seed, rank=rank, world=world)
+    val_sets = validation_sets(opts)
     model = Yolo3D(config).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.train.lr,
                                   weight_decay=config.train.weight_decay)
@@ -244,6 +321,8 @@ def _start(config: Config, opts: RunOptions) -> _Run:
         print("yolo3d train: fp32 on this CPU, which runs bfloat16 natively: --precision mixed "
               "trains about 1.4x faster (docs/training.md, Mixed precision)", file=sys.stderr)
     scaler = grad_scaler(device, amp_dtype)
+    if state is None and opts.init is not None:
+        _load_init(model, Path(opts.init), device, is_main and opts.progress)
     if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
@@ -251,7 +330,7 @@ def _start(config: Config, opts: RunOptions) -> _Run:
             scaler.load_state_dict(state["scaler"])
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
-    per_rank = math.ceil(len(dataset) / world)
+    per_rank = math.ceil(sum(len(d) for d in datasets) / world)
     steps_per_epoch = math.ceil(per_rank / config.train.batch_size)
     if opts.steps_per_epoch:
         steps_per_epoch = min(steps_per_epoch, opts.steps_per_epoch)
@@ -262,10 +341,40 @@ def _start(config: Config, opts: RunOptions) -> _Run:
         last_epoch = min(last_epoch, start_epoch + opts.stop_after)
     return _Run(config=config, opts=opts, out=out, device=device, rank=rank, world=world,
                 model=model, net=net, optimizer=optimizer, scaler=scaler, amp_dtype=amp_dtype,
-                dataset=dataset, anchors=make_anchors(config), val_root=val_root,
-                val_ids=val_ids, steps_per_epoch=steps_per_epoch,
+                datasets=datasets, mix=mix, anchors=make_anchors(config), val_sets=val_sets,
+                steps_per_epoch=steps_per_epoch,
                 total_steps=steps_per_epoch * config.train.epochs, start_epoch=start_epoch,
                 last_epoch=last_epoch, step=step, best=best, history=history)
+
+
+def _gt_database(path: Path, config: Config) -> Database:
+    """--gt-database, checked against the config before any work: its classes are the run's,
+    and train.gt_paste asks for objects (else the database would silently do nothing)."""
+    if not any(config.train.gt_paste):
+        raise ValueError(f"--gt-database {path}: train.gt_paste is off; set a count per class "
+                         f"of {', '.join(config.classes)} in --config, e.g. "
+                         '{"train": {"gt_paste": [10, 8, 8]}}')
+    database = load_database(path)
+    if tuple(database.classes) != tuple(config.classes):
+        raise ValueError(f"--gt-database {path}: its classes {list(database.classes)} are not "
+                         f"this run's {list(config.classes)}")
+    return database
+
+
+def _load_init(model: nn.Module, path: Path, device: torch.device, say: bool) -> None:
+    """--init: the weights of another run's checkpoint (its optimiser, schedule and history
+    stay behind). Weights of another shape (another preset) are a ValueError that says so."""
+    state = load_checkpoint(path, device)
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as e:
+        preset = state["config"].get("preset", "?")
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"--init {path}: its weights ({preset} preset) do not fit this "
+                         f"run's network: {first}") from None
+    if say:
+        print(f"yolo3d train: starting from the weights of {path} (epoch {state['epoch']})",
+              file=sys.stderr)
 
 
 def _train_epoch(run: _Run, epoch: int) -> dict:
@@ -274,20 +383,27 @@ def _train_epoch(run: _Run, epoch: int) -> dict:
     from tqdm import tqdm
 
     config, device = run.config, run.device
-    run.dataset.set_epoch(epoch)
-    if run.world > 1:
+    for d in run.datasets:
+        d.set_epoch(epoch)
+    dataset = (run.datasets[0] if len(run.datasets) == 1
+               else torch.utils.data.ConcatDataset(run.datasets))
+    if run.mix is not None:
+        sampler = run.mix
+        sampler.set_epoch(epoch)
+    elif run.world > 1:
         sampler = torch.utils.data.distributed.DistributedSampler(
-            run.dataset, run.world, run.rank, shuffle=True, seed=config.seed)
+            dataset, run.world, run.rank, shuffle=True, seed=config.seed)
         sampler.set_epoch(epoch)
     else:
         sampler = torch.utils.data.RandomSampler(
-            run.dataset, generator=torch.Generator().manual_seed(config.seed * 100003 + epoch))
+            dataset, generator=torch.Generator().manual_seed(config.seed * 100003 + epoch))
     loader = torch.utils.data.DataLoader(
-        run.dataset, batch_size=config.train.batch_size, sampler=sampler, collate_fn=collate,
+        dataset, batch_size=config.train.batch_size, sampler=sampler, collate_fn=collate,
         num_workers=config.train.workers, persistent_workers=False,
         pin_memory=device.type == "cuda")
     run.net.train()
-    sums = {k: 0.0 for k in LOSS_TERMS}
+    terms = loss_terms(config)
+    sums = {k: 0.0 for k in terms}
     n_steps = 0
     t0 = time.time()
     bar = tqdm(loader, total=run.steps_per_epoch, desc=f"epoch {epoch + 1}/{config.train.epochs}",
@@ -300,7 +416,7 @@ def _train_epoch(run: _Run, epoch: int) -> dict:
             group["lr"] = lr
         values = train_step(run.net, run.optimizer, run.scaler, batch, run.anchors, config,
                             device, run.amp_dtype)
-        for k in LOSS_TERMS:
+        for k in terms:
             sums[k] += values[k]
         n_steps += 1
         run.step += 1
@@ -313,7 +429,7 @@ def _train_epoch(run: _Run, epoch: int) -> dict:
     row = {"epoch": epoch + 1, "step": run.step, "lr": lr_at(run.step, run.total_steps, config),
            "seconds": round(time.time() - t0, 1),
            "precision": dtype_name(run.amp_dtype),
-           **{k: sums[k] / max(1, n_steps) for k in LOSS_TERMS}}
+           **{k: sums[k] / max(1, n_steps) for k in terms}}
     if device.type == "cuda":  # what the next run's batch size can be chosen from
         row["gpu_max_mem_gb"] = round(torch.cuda.max_memory_allocated(device) / 1e9, 2)
     if run.world > 1:
@@ -324,14 +440,18 @@ def _train_epoch(run: _Run, epoch: int) -> dict:
 
 
 def _validate(run: _Run, epoch: int, row: dict) -> None:
-    """Every val_every epochs and after the last: Car AP_BEV / AP_3D on the val frames, into
-    the row."""
+    """Every val_every epochs and after the last: Car AP_BEV / AP_3D on each val source's
+    frames, into the row (the first source's under the plain names)."""
     config = run.config
-    if run.val_ids and ((epoch + 1) % config.train.val_every == 0
-                        or epoch + 1 == config.train.epochs):
-        gts, dts = predict_frames(run.model, run.val_root, run.val_ids, config, run.device,
+    if (epoch + 1) % config.train.val_every != 0 and epoch + 1 != config.train.epochs:
+        return
+    for val in run.val_sets:
+        if not val.frame_ids:
+            continue
+        gts, dts = predict_frames(run.model, val.root, val.frame_ids, config, run.device,
                                   config.eval_score_threshold, progress=run.opts.progress)
-        row.update(validation_aps(gts, dts, config))
+        prefix = f"{val.label}/" if val.label else ""
+        row.update({prefix + k: v for k, v in validation_aps(gts, dts, config).items()})
 
 
 def _save(run: _Run, epoch: int, row: dict) -> None:
@@ -342,11 +462,11 @@ def _save(run: _Run, epoch: int, row: dict) -> None:
     validated = "3d_R40_moderate" in row
     score = row.get("3d_R40_moderate", -1.0)
     args = (run.model, run.optimizer, run.scaler, run.config, epoch + 1, run.step)
-    save_checkpoint(run.out / "last.pt", *args, max(run.best, score), run.history,
-                    str(run.opts.data))
+    data = run.opts.data_description
+    save_checkpoint(run.out / "last.pt", *args, max(run.best, score), run.history, data)
     if validated and score > run.best:
         run.best = score
-        save_checkpoint(run.out / "best.pt", *args, run.best, run.history, str(run.opts.data))
+        save_checkpoint(run.out / "best.pt", *args, run.best, run.history, data)
     if epoch + 1 == run.last_epoch or time.monotonic() - run.plotted_at >= PLOT_EVERY_S:
         plot_losses(run.out / "steps.csv", run.out / "loss.png")
         run.plotted_at = time.monotonic()

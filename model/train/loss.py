@@ -20,21 +20,30 @@ from yolo3d.model.coding import BOX_CODE
 from yolo3d.model.config import Config
 
 
-# The terms `yolo_loss` returns, in the order the logs write them.
-LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "total")
+# The terms `yolo_loss` can return, in the order the logs write them ("dir" only with
+# direction bins).
+LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "dir", "total")
+
+
+def loss_terms(config: Config) -> tuple[str, ...]:
+    """The terms `yolo_loss` returns for this config."""
+    return tuple(k for k in LOSS_TERMS if k != "dir" or config.direction_bins)
 
 def split_head(head: torch.Tensor, config: Config) -> torch.Tensor:
-    """head (B, A*(8+K), H, W) -> (B, H, W, A, 8+K): per anchor t_x..t_yaw, c, p_1..p_K."""
+    """head (B, A*(8+K+D), H, W) -> (B, H, W, A, 8+K+D): per anchor t_x..t_yaw, c, p_1..p_K,
+    d_1..d_D."""
     b, _, h, w = head.shape
     a = config.num_anchors_per_cell
-    return head.view(b, a, 8 + len(config.classes), h, w).permute(0, 3, 4, 1, 2)
+    return head.view(b, a, config.anchor_channels, h, w).permute(0, 3, 4, 1, 2)
 
 
 def yolo_loss(head: torch.Tensor, obj: torch.Tensor, box: torch.Tensor, cls: torch.Tensor,
-              ignore: torch.Tensor, config: Config) -> dict[str, torch.Tensor]:
-    """head (B, A*(8+K), H, W); obj (B, H, W, A) bool; box (B, H, W, A, 7) float targets;
+              ignore: torch.Tensor, config: Config,
+              direction: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """head (B, A*(8+K+D), H, W); obj (B, H, W, A) bool; box (B, H, W, A, 7) float targets;
     cls (B, H, W, A) int64 (-1 where no object); ignore (B, H, W, A) bool: predictors left out
-    of the no-object term. Returns {"coord", "size", "yaw", "obj", "noobj", "cls", "total"}."""
+    of the no-object term; direction (B, H, W, A) int64 bins (-1 where no object), needed
+    with direction bins. Returns `loss_terms(config)` by name."""
     pred = split_head(head, config).float()
     batch = head.shape[0]
     o = pred[obj]  # (P, 8+K) responsible predictors
@@ -49,8 +58,14 @@ def yolo_loss(head: torch.Tensor, obj: torch.Tensor, box: torch.Tensor, cls: tor
         "yaw": config.lambda_coord * ((o[:, 6] - t[:, 6]) ** 2).sum(),
         "obj": ((conf[obj] - 1.0) ** 2).sum(),
         "noobj": config.lambda_noobj * (conf[noobj] ** 2).sum(),
-        "cls": ((torch.softmax(o[:, BOX_CODE + 1:], dim=-1) - onehot) ** 2).sum(),
+        "cls": ((torch.softmax(o[:, BOX_CODE + 1:BOX_CODE + 1 + k], dim=-1) - onehot) ** 2).sum(),
     }
+    if config.direction_bins:
+        # As the class term, squared error on the softmax: the bins are a two-way class.
+        bins = torch.nn.functional.one_hot(direction[obj].clamp(min=0),
+                                           config.direction_bins).to(o.dtype)
+        d = torch.softmax(o[:, BOX_CODE + 1 + k:], dim=-1)
+        terms["dir"] = config.lambda_direction * ((d - bins) ** 2).sum()
     terms = {name: value / batch for name, value in terms.items()}
     terms["total"] = sum(terms.values())
     return terms

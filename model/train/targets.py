@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from yolo3d.model.coding import anchor_classes, anchor_cell_size, encode
+from yolo3d.model.coding import anchor_cell_size, anchor_classes, direction_bin, encode
 from yolo3d.model.config import Config
 from yolo3d.model.iou import bev_iou_lidar, lidar_to_bev, rect_iou_pairs, within_reach
 
@@ -29,13 +29,15 @@ class Targets:
 
     obj (H, W, B) bool: responsible predictors; box (H, W, B, 7) float32 encoded targets
     (zero elsewhere); cls (H, W, B) int64 class index (-1 elsewhere); gt_index (H, W, B) int64
-    index into the frame's boxes (-1 elsewhere); dropped: boxes that found no free anchor or
-    lie outside the range."""
+    index into the frame's boxes (-1 elsewhere); direction (H, W, B) int64: 0 where the box
+    faces its decoded yaw, 1 where it faces the opposite way (-1 elsewhere; used only with
+    config.direction_bins); dropped: boxes that found no free anchor or lie outside the range."""
 
     obj: np.ndarray
     box: np.ndarray
     cls: np.ndarray
     gt_index: np.ndarray
+    direction: np.ndarray
     dropped: int
 
 
@@ -50,8 +52,9 @@ def assign_targets(boxes: np.ndarray, classes: np.ndarray, anchors: np.ndarray,
     box = np.zeros((h_out, w_out, b, 7), dtype=np.float32)
     cls = np.full((h_out, w_out, b), -1, dtype=np.int64)
     gt_index = np.full((h_out, w_out, b), -1, dtype=np.int64)
+    direction = np.full((h_out, w_out, b), -1, dtype=np.int64)
     if len(boxes) == 0:
-        return Targets(obj, box, cls, gt_index, 0)
+        return Targets(obj, box, cls, gt_index, direction, 0)
 
     cx, cy = anchor_cell_size(config)
     col = np.floor((boxes[:, 0] - config.x_range[0]) / cx).astype(np.int64)
@@ -84,10 +87,12 @@ def assign_targets(boxes: np.ndarray, classes: np.ndarray, anchors: np.ndarray,
                 box[row[i], col[i], a] = encode(boxes[i], anchors[row[i], col[i], a])
                 cls[row[i], col[i], a] = classes[i]
                 gt_index[row[i], col[i], a] = i
+                direction[row[i], col[i], a] = direction_bin(boxes[i, 6],
+                                                             anchors[row[i], col[i], a, 6])
                 break
         else:
             dropped += 1
-    return Targets(obj, box, cls, gt_index, dropped)
+    return Targets(obj, box, cls, gt_index, direction, dropped)
 
 
 def ignore_mask(pred_boxes: np.ndarray, boxes: np.ndarray, threshold: float) -> np.ndarray:

@@ -113,6 +113,52 @@ def test_head_parity(bundle_dir, clouds):
         assert np.linalg.norm(out - ref) / np.linalg.norm(ref) <= 1e-4
 
 
+def test_direction_bins_are_served_as_pytorch_decodes_them(tmp_path, clouds):
+    """A head with direction bins (the shipped weights, two more channels per anchor) exports,
+    serves, and turns the boxes it says face the other way: the same detections as PyTorch's,
+    and some of them turned by pi from the head without bins."""
+    from yolo3d.model.checkpoint import save_checkpoint
+    from yolo3d.model.geometry import wrap_angle
+    from yolo3d.model.networks import Yolo3D
+
+    plain, config, _ = model_from_checkpoint(CHECKPOINT)
+    binned = config.replace(direction_bins=2)
+    model = Yolo3D(binned)
+    weights = {k: v for k, v in plain.state_dict().items() if not k.startswith("net.head.")}
+    assert model.load_state_dict(weights, strict=False).missing_keys == ["net.head.weight",
+                                                                         "net.head.bias"]
+    a, old, new = config.num_anchors_per_cell, config.anchor_channels, binned.anchor_channels
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for name in ("weight", "bias"):
+            src = getattr(plain.net.head, name).view(a, old, *getattr(plain.net.head, name).shape[1:])
+            dst = getattr(model.net.head, name).view(a, new, *src.shape[2:])
+            dst[:, :old] = src
+            dst[:, old:] = torch.randn(dst[:, old:].shape, generator=gen) * 0.05
+    model.eval()
+    ckpt = tmp_path / "binned.pt"
+    save_checkpoint(ckpt, model, torch.optim.SGD(model.parameters(), lr=0.0),
+                    torch.amp.GradScaler("cpu", enabled=False), binned, 1, 1, -1.0, [], "test")
+    export_bundle(ckpt, tmp_path / "bundle", precisions=("fp32",))
+    pipeline = Pipeline(tmp_path / "bundle", provider="cpu", precision="fp32")
+    anchors = make_anchors(binned)
+    thr = config.eval_score_threshold
+    turned = kept = 0
+    for pts in clouds:
+        ref = predict_points(model, pts, anchors, binned, torch.device("cpu"), thr)
+        got = pipeline.detect(pts, score_threshold=thr).detections
+        assert len(got) == len(ref) > 0
+        np.testing.assert_allclose(got.boxes, ref.boxes, atol=1e-3, rtol=0)
+        without = predict_points(plain, pts, anchors, config, torch.device("cpu"), thr)
+        assert len(without) == len(ref)  # the bins change headings, never scores or boxes
+        np.testing.assert_allclose(without.boxes[:, :6], ref.boxes[:, :6], atol=1e-5)
+        gap = np.abs(wrap_angle(ref.boxes[:, 6] - without.boxes[:, 6]))
+        assert np.all(np.isclose(gap, 0, atol=1e-5) | np.isclose(gap, np.pi, atol=1e-5))
+        turned += int(np.isclose(gap, np.pi, atol=1e-5).sum())
+        kept += int(np.isclose(gap, 0, atol=1e-5).sum())
+    assert turned > 0 and kept > 0
+
+
 def test_reduced_precision_variants_run(bundle_dir, clouds):
     """fp16 stays close to fp32 (its speed is a GPU matter); int8 runs and keeps the output's
     shape. How good int8's detections are is measured by AP in benchmarks/bench_precision.py."""

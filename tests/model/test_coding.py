@@ -75,3 +75,54 @@ def test_decode_candidates_equals_decode_head_above_the_threshold():
         np.testing.assert_allclose(b, boxes.reshape(-1, 7)[want], rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(o, obj.reshape(-1)[want], rtol=1e-6)
         np.testing.assert_allclose(p, probs.reshape(-1, len(cfg.classes))[want], rtol=1e-6)
+
+
+# ---- direction bins ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("anchor_yaw", [0.0, np.pi / 2])
+def test_direction_bin_recovers_the_heading_both_ways_round(anchor_yaw):
+    """Hand-made boxes facing every way: encode (yaw modulo pi) + the bin decode to the box's
+    own heading, and a box and its opposite get the same offset but different bins."""
+    yaws = np.linspace(-np.pi, np.pi, 73)[:-1] + 0.01
+    boxes = np.zeros((len(yaws), 7))
+    boxes[:, 3:6] = (4.0, 1.6, 1.5)
+    boxes[:, 6] = yaws
+    anchors = np.zeros_like(boxes)
+    anchors[:, 3:6] = (4.0, 1.6, 1.6)
+    anchors[:, 6] = anchor_yaw
+    t = coding.encode(boxes, anchors)
+    bins = coding.direction_bin(yaws, anchor_yaw)
+    back = coding.apply_direction(coding.decode(t, anchors), bins)
+    assert np.allclose(wrap_angle(back[:, 6] - yaws), 0.0, atol=1e-9)
+    turned = boxes.copy()
+    turned[:, 6] = wrap_angle(yaws + np.pi)
+    offset_gap = wrap_angle(coding.encode(turned, anchors)[:, 6] - t[:, 6], np.pi, -np.pi / 2)
+    assert np.allclose(offset_gap, 0.0, atol=1e-9)
+    assert np.array_equal(coding.direction_bin(turned[:, 6], anchor_yaw), 1 - bins)
+    assert set(bins.tolist()) == {0, 1}
+    # Without the bin the heading is only right half of the time.
+    plain = coding.decode(t, anchors)[:, 6]
+    assert np.isclose(np.mean(np.isclose(wrap_angle(plain - yaws), 0.0)), 0.5, atol=0.02)
+
+
+def test_the_head_s_direction_channels_turn_the_box():
+    """A hand-made head with direction bins: a car ahead facing -x decodes facing -x (yaw pi)
+    when d_2 wins, +x when d_1 wins; without bins the same channels are not there."""
+    cfg = get_config("fast", direction_bins=2)
+    assert cfg.anchor_channels == 8 + 3 + 2 and cfg.head_channels == 6 * 13
+    anchors = coding.make_anchors(cfg)
+    h, w = cfg.output_grid
+    for winner, want in ((0, 0.0), (1, np.pi)):
+        head = np.zeros((cfg.num_anchors_per_cell, cfg.anchor_channels, h, w))
+        head[:, 7] = -20.0  # no objects ...
+        head[0, 7, 10, 12] = 20.0  # ... but a car, anchor 0 (yaw 0) of cell (10, 12)
+        head[0, 8, 10, 12] = 20.0
+        head[0, 11 + winner, 10, 12] = 5.0
+        boxes, objectness, probs = coding.decode_candidates(
+            head.reshape(-1, h, w), anchors, cfg, 0.5)
+        assert len(boxes) == 1 and np.isclose(abs(wrap_angle(boxes[0, 6] - want)), 0.0)
+        full, _, _ = coding.decode_head(head.reshape(-1, h, w), anchors, cfg)
+        assert np.allclose(full[10, 12, 0], boxes[0])
+    with pytest.raises(ValueError, match="direction_bins"):
+        get_config("fast", direction_bins=3)

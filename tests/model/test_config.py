@@ -69,6 +69,8 @@ def test_layers_preset_file_flags(tmp_path):
     assert (c.train.lr, c.train.precision, c.train.epochs) == (0.001, "mixed", 3)
     assert c.train.batch_size == fast.train.batch_size and c.voxel_size == fast.voxel_size
     assert Config.from_layers("fast") == fast
+    pasting = Config.from_layers("fast", train={"gt_paste": [10, 8, 8]})
+    assert pasting.train.gt_paste == (10, 8, 8) and hash(pasting)  # a tuple, as from a file
     f.write_text("{not json")
     with pytest.raises(ValueError, match="c.json: not valid JSON"):
         Config.from_layers("fast", f)

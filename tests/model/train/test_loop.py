@@ -14,13 +14,16 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import REPO
+from tests.conftest import REPO, SAMPLE_IDS
 from yolo3d.model import kitti
 from yolo3d.model.checkpoint import load_checkpoint, model_from_checkpoint
 from yolo3d.model.config import get_config
+from yolo3d.model.networks import Yolo3D
 from yolo3d.model.synth.dataset import generate_dataset
 from yolo3d.model.train import loop as train_module
-from yolo3d.model.train.dataset import KittiDataset, collate, load_frame
+from yolo3d.model.train.dataset import KittiDataset, collate
+from yolo3d.model.train.frames import load_frame
+from yolo3d.model.train.gt_database import build_database
 from yolo3d.model.train.loop import RunOptions, cpu_has_native_bf16, forward_dtype, lr_at, train
 
 
@@ -193,6 +196,79 @@ def test_checkpoint_loads_weights_only_and_refuses_others(tiny_data, tmp_path):
         load_checkpoint(bad)
     with pytest.raises(FileNotFoundError):
         load_checkpoint(tmp_path / "none.pt")
+
+
+def test_two_data_sets_mixed_validated_on_both_and_fine_tuned(tiny_data, kitti_root, tmp_path):
+    """--data twice with --mix, --val-data twice (the second's columns named after it), and
+    --init: the weights of another run, with a fresh optimiser and schedule."""
+    real_split = tmp_path / "real.txt"
+    kitti.write_image_set(real_split, SAMPLE_IDS)
+    first = tmp_path / "first"
+    train(small_config(epochs=1), RunOptions(data=tiny_data, out=first, progress=False,
+                                             steps_per_epoch=1, max_val_frames=1))
+    cfg = small_config(epochs=1)
+    opts = RunOptions(data=[tiny_data, kitti_root], train_split=["train", real_split],
+                      mix=[1.0, 3.0], val_data=[tiny_data, kitti_root],
+                      val_split=["val", real_split], out=tmp_path / "mixed", progress=False,
+                      steps_per_epoch=1, max_val_frames=1, init=first / "last.pt")
+    run = train_module._start(cfg, opts)
+    assert [len(d) for d in run.datasets] == [4, 3] and run.datasets[1].source == 1
+    assert run.mix.counts.tolist() == [2, 5]  # 7 draws an epoch, a quarter of them synthetic
+    assert [v.label for v in run.val_sets] == ["", kitti_root.name]
+    init = load_checkpoint(first / "last.pt")["model"]
+    for k, v in run.model.state_dict().items():
+        assert torch.equal(v, init[k]), k
+    assert run.step == 0 and run.start_epoch == 0  # a new schedule, not a resume
+    row = train(cfg, opts)
+    assert "3d_R40_moderate" in row and f"{kitti_root.name}/3d_R40_moderate" in row
+    header = (tmp_path / "mixed" / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert f"{kitti_root.name}/bev_R40_moderate" in header
+    assert load_checkpoint(tmp_path / "mixed" / "last.pt")["data"] == f"{tiny_data}, {kitti_root}"
+
+    other = tmp_path / "paper.pt"
+    paper = get_config("paper")
+    torch.save({**load_checkpoint(first / "last.pt"), "config": paper.to_dict(),
+                "model": Yolo3D(paper).state_dict()}, other)
+    with pytest.raises(ValueError, match="paper preset.*do not fit"):
+        train_module._start(cfg, RunOptions(data=tiny_data, out=tmp_path / "x", init=other,
+                                            progress=False))
+    with pytest.raises(ValueError, match="2 --mix values for 3 data roots"):
+        train_module._start(cfg, RunOptions(data=[tiny_data] * 3, mix=[1, 1], out=tmp_path / "y",
+                                            progress=False))
+
+
+def test_a_ground_truth_database_feeds_every_data_set(tiny_data, kitti_real_root, tmp_path):
+    """--gt-database: real objects are pasted into the synthetic frames; a database the run
+    cannot use is refused before any work."""
+    cfg = small_config(epochs=1)
+    db = tmp_path / "db.npz"
+    real_ids = kitti.read_image_set(kitti_real_root / "ImageSets" / "trainval.txt")[:20]
+    build_database(kitti_real_root, real_ids, cfg, progress=False).save(db)
+    pasting = cfg.replace(train=dataclasses.replace(cfg.train, gt_paste=(10, 0, 0)))
+    opts = RunOptions(data=[tiny_data, tiny_data], out=tmp_path / "run", progress=False,
+                      steps_per_epoch=1, max_val_frames=1, gt_database=db)
+    run = train_module._start(pasting, opts)
+    assert all(d.database is not None and len(d.database) > 0 for d in run.datasets)
+    plain = KittiDataset(tiny_data, run.datasets[0].frame_ids, pasting, train=True)
+    assert sum(len(d["gt_boxes"]) for d in (run.datasets[0][i] for i in range(4))) > \
+        sum(len(d["gt_boxes"]) for d in (plain[i] for i in range(4)))
+    assert "total" in train(pasting, opts)
+    with pytest.raises(ValueError, match="train.gt_paste is off"):
+        train_module._start(cfg, opts)
+    other = cfg.replace(classes=("Car",), anchors=cfg.anchors[:1],
+                        train=dataclasses.replace(cfg.train, gt_paste=(5,)))
+    with pytest.raises(ValueError, match="are not this run's"):
+        train_module._start(other, opts)
+
+
+def test_direction_bins_train_and_log_their_term(tiny_data, tmp_path):
+    cfg = small_config(epochs=1).replace(direction_bins=2)
+    row = train(cfg, RunOptions(data=tiny_data, out=tmp_path, progress=False, steps_per_epoch=2,
+                                max_val_frames=1))
+    assert row["dir"] > 0 and math.isfinite(row["total"])
+    header = (tmp_path / "steps.csv").read_text().splitlines()[0].split(",")
+    assert header.index("cls") < header.index("dir") < header.index("total")
+    assert " dir " in train_module.format_epoch(row)
 
 
 def test_two_ranks_stay_in_step(tiny_data, tmp_path):

@@ -95,3 +95,34 @@ def test_decode_head_reads_the_same_layout():
         assert np.allclose(decoded[r, c, a, :6], boxes[i, :6], atol=1e-5)
         assert objectness[r, c, a] > 0.99 and probs[r, c, a].argmax() == t.cls[r, c, a]
     assert (objectness[~t.obj] < 1e-6).all()
+
+
+def test_the_direction_term_with_direction_bins():
+    """With two bins a head that says the right way costs nothing, the wrong way costs
+    lambda_direction per object (softmax saturated), and the other terms do not move."""
+    cfg = get_config("fast", direction_bins=2)
+    anchors = coding.make_anchors(cfg)
+    boxes = np.array([[20.3, 5.1, -0.9, 4.2, 1.7, 1.5, 0.1 + np.pi],
+                      [35.0, -8.0, -0.7, 0.8, 0.6, 1.7, 1.5]])
+    t = assign_targets(boxes, np.array([0, 1]), anchors, cfg)
+    assert sorted(t.direction[t.obj].tolist()) == [0, 1]  # the car faces away from its anchor
+    a, c = cfg.num_anchors_per_cell, cfg.anchor_channels
+    head = torch.zeros(1, a, c, H, W)
+    per = head[0].permute(2, 3, 0, 1)
+    per[..., :7] = torch.from_numpy(t.box)
+    per[..., 7] = torch.where(torch.from_numpy(t.obj), 30.0, -30.0)
+    per[..., 8:11] = torch.nn.functional.one_hot(torch.from_numpy(t.cls).clamp(min=0), 3) * 30.0
+    direction = torch.from_numpy(t.direction)
+    per[..., 11:] = torch.nn.functional.one_hot(direction.clamp(min=0), 2) * 30.0
+    batch = (torch.from_numpy(t.obj)[None], torch.from_numpy(t.box)[None],
+             torch.from_numpy(t.cls)[None], torch.zeros(1, H, W, a, dtype=torch.bool))
+    right = yolo_loss(head.reshape(1, a * c, H, W), *batch, cfg, direction[None])
+    assert set(right) == {"coord", "size", "yaw", "obj", "noobj", "cls", "dir", "total"}
+    assert float(right["total"]) == pytest.approx(0.0, abs=1e-6)
+    per[..., 11:] = per[..., 11:].flip(-1)  # both objects the wrong way round
+    wrong = yolo_loss(head.reshape(1, a * c, H, W), *batch, cfg, direction[None])
+    assert float(wrong["dir"]) == pytest.approx(2 * 2 * cfg.lambda_direction, rel=1e-6)
+    assert float(wrong["cls"]) == pytest.approx(0.0, abs=1e-6)
+    assert "dir" not in yolo_loss(_perfect_head(t := assign_targets(boxes, np.array([0, 1]),
+                                                                      ANCHORS, CFG)),
+                                  *_batch(t), CFG)
