@@ -322,7 +322,7 @@ def _start(config: Config, opts: RunOptions) -> _Run:
               "trains about 1.4x faster (docs/training.md, Mixed precision)", file=sys.stderr)
     scaler = grad_scaler(device, amp_dtype)
     if state is None and opts.init is not None:
-        _load_init(model, Path(opts.init), device, is_main and opts.progress)
+        _load_init(model, config, Path(opts.init), device, is_main and opts.progress)
     if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
@@ -361,20 +361,45 @@ def _gt_database(path: Path, config: Config) -> Database:
     return database
 
 
-def _load_init(model: nn.Module, path: Path, device: torch.device, say: bool) -> None:
+def _load_init(model: nn.Module, config: Config, path: Path, device: torch.device,
+               say: bool) -> None:
     """--init: the weights of another run's checkpoint (its optimiser, schedule and history
-    stay behind). Weights of another shape (another preset) are a ValueError that says so."""
+    stay behind). A checkpoint whose head lacks this run's direction bins gives every weight
+    but those new channels, which start afresh. Weights of another shape (another preset) are
+    a ValueError that says so."""
     state = load_checkpoint(path, device)
+    weights = dict(state["model"])
+    fresh = _widen_head(weights, Config.from_dict(state["config"]), config, model)
     try:
-        model.load_state_dict(state["model"])
+        model.load_state_dict(weights)
     except RuntimeError as e:
         preset = state["config"].get("preset", "?")
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ValueError(f"--init {path}: its weights ({preset} preset) do not fit this "
                          f"run's network: {first}") from None
     if say:
-        print(f"yolo3d train: starting from the weights of {path} (epoch {state['epoch']})",
-              file=sys.stderr)
+        extra = f"; the head's {fresh} new channels per anchor start afresh" if fresh else ""
+        print(f"yolo3d train: starting from the weights of {path} (epoch {state['epoch']})"
+              f"{extra}", file=sys.stderr)
+
+
+def _widen_head(weights: dict, old: Config, new: Config, model: nn.Module) -> int:
+    """Where only the direction bins differ, give `weights` this model's head shape: each
+    anchor's first channels from the checkpoint, the added ones as the model initialised
+    them. -> the number of channels added per anchor (0: nothing changed)."""
+    added = new.anchor_channels - old.anchor_channels
+    if (added <= 0 or old.direction_bins or old.classes != new.classes
+            or old.num_anchors_per_cell != new.num_anchors_per_cell):
+        return 0
+    own = model.state_dict()
+    a = new.num_anchors_per_cell
+    for name in ("net.head.weight", "net.head.bias"):
+        src = weights[name]
+        dst = own[name].clone()
+        dst.view(a, new.anchor_channels, *dst.shape[1:])[:, :old.anchor_channels] = \
+            src.view(a, old.anchor_channels, *src.shape[1:])
+        weights[name] = dst
+    return added
 
 
 def _train_epoch(run: _Run, epoch: int) -> dict:

@@ -232,6 +232,18 @@ def test_two_data_sets_mixed_validated_on_both_and_fine_tuned(tiny_data, kitti_r
     with pytest.raises(ValueError, match="paper preset.*do not fit"):
         train_module._start(cfg, RunOptions(data=tiny_data, out=tmp_path / "x", init=other,
                                             progress=False))
+    # A head that gains direction bins keeps each anchor's channels; the new ones start afresh.
+    binned = cfg.replace(direction_bins=2)
+    run = train_module._start(binned, RunOptions(data=tiny_data, out=tmp_path / "z",
+                                                 init=first / "last.pt", progress=False))
+    head = run.model.state_dict()["net.head.weight"]
+    a, old = cfg.num_anchors_per_cell, cfg.anchor_channels
+    fresh = Yolo3D(binned).state_dict()["net.head.weight"]
+    assert torch.equal(head.view(a, old + 2, -1)[:, :old], init["net.head.weight"].view(a, old, -1))
+    assert head.shape == fresh.shape and not torch.equal(head, fresh)
+    for k, v in run.model.state_dict().items():
+        if not k.startswith("net.head."):
+            assert torch.equal(v, init[k]), k
     with pytest.raises(ValueError, match="2 --mix values for 3 data roots"):
         train_module._start(cfg, RunOptions(data=[tiny_data] * 3, mix=[1, 1], out=tmp_path / "y",
                                             progress=False))
