@@ -5,7 +5,8 @@
   format), model_info, pictures.
 - PyTorch: networks (VFE + 3DNet), checkpoint (save, load safely), predict (the model's
   detections, decoded and selected as the server does).
-- train/ (PyTorch): augment, dataset, targets, loss, log, loop.
+- train/: frames, gt_database, augment, targets, splits, options (NumPy); dataset, sampler,
+  loss, log, loop (PyTorch).
 - eval/ (NumPy): the KITTI object evaluation and its report.
 - synth/ (NumPy): the synthetic world that supplies training volume.
 """

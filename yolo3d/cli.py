@@ -103,7 +103,8 @@ def _train_config(args: argparse.Namespace):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from yolo3d.model.train.loop import RunOptions, train
+    from yolo3d.model.train.loop import train
+    from yolo3d.model.train.options import RunOptions
 
     config, overrides = _train_config(args)
     opts = RunOptions(data=[Path(d) for d in args.data], out=Path(args.out), resume=args.resume,

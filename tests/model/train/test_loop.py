@@ -24,7 +24,8 @@ from yolo3d.model.train import loop as train_module
 from yolo3d.model.train.dataset import KittiDataset, collate
 from yolo3d.model.train.frames import load_frame
 from yolo3d.model.train.gt_database import build_database
-from yolo3d.model.train.loop import RunOptions, cpu_has_native_bf16, forward_dtype, lr_at, train
+from yolo3d.model.train.loop import cpu_has_native_bf16, forward_dtype, lr_at, train
+from yolo3d.model.train.options import RunOptions
 
 
 @pytest.fixture(scope="module")
