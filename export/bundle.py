@@ -4,7 +4,7 @@
         model.json          manifest: config, input contract, graphs with SHA-256, versions,
                             training summary (server/bundle.py reads and verifies it)
         vfe.onnx            fp32   voxels (N, T, 7), num_points (N,) -> features (N, C)
-        3dnet.onnx          fp32   features (N, C), coords (N, 3) -> head (1, A*(8+K), H', W')
+        3dnet.onnx          fp32   features (N, C), coords (N, 3) -> head (1, A*(8+K+D), H', W')
         vfe.fp16.onnx       fp16 weights and arithmetic, float32 inputs and outputs (for CUDA)
         3dnet.fp16.onnx
         3dnet.int8.onnx     static QDQ int8, calibrated on synthetic frames (the int8 variant

@@ -1,7 +1,7 @@
 """PyTorch -> the two ONNX graphs the service runs.
 
     vfe.onnx    voxels (N, T, 7) float32, num_points (N,) int32  ->  features (N, C) float32
-    3dnet.onnx  features (N, C) float32, coords (N, 3) int32 (z, y, x)  ->  head (1, A*(8+K), H', W')
+    3dnet.onnx  features (N, C) float32, coords (N, 3) int32 (z, y, x) -> head (1, A*(8+K+D), H', W')
 
 N is a dynamic axis. The scatter into the bird's-eye view happens inside 3dnet.onnx, and in a
 form that never builds the dense C*D x H x W grid at all: the first convolution is computed

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 # The 3DNet layers of thesis Table 4.1: ("conv", kernel, filters) or ("pool",). The last 1x1 conv
-# (B * (8 + K) filters, no BN, no activation) is the head and is added by the network itself.
+# (B * (8 + K + D) filters, no BN, no activation) is the head and is added by the network itself.
 PAPER_3DNET: tuple[tuple, ...] = (
     ("conv", 3, 64), ("conv", 3, 128), ("pool",),
     ("conv", 3, 128), ("conv", 1, 64), ("conv", 3, 128), ("pool",),
@@ -99,7 +99,7 @@ class Config:
     # FLN: VFE(a, b) layers given by their output widths b, then FC(fln_out) + max-pool.
     vfe_widths: tuple[int, ...] = (16, 16, 16)
     fln_out: int = 16  # C
-    # 3DNet body; the network appends the B * (8 + K) head.
+    # 3DNet body; the network appends the B * (8 + K + D) head.
     net_layers: tuple[tuple, ...] = PAPER_3DNET
     classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
     anchors: tuple[Anchor, ...] = DEFAULT_ANCHORS

@@ -3,7 +3,7 @@ stack) and 3DNet (a YOLOv2-style CNN over the bird's-eye view), plus the scatter
 
     voxels (N, T, 7), num_points (N,)  --FLN-->  features (N, C)
     features (N, C), coords (N, 4) b,z,y,x  --scatter-->  grid (B, C*D, H, W)
-    grid  --3DNet-->  head (B, B_a*(8+K), H/s, W/s)
+    grid  --3DNet-->  head (B, B_a*(8+K+D), H/s, W/s)
 """
 from __future__ import annotations
 
@@ -159,7 +159,7 @@ class ThreeDNet(nn.Module):
             self.head.bias[7::config.anchor_channels].fill_(-math.log(9.0))
 
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
-        """grid (B, C*D, H, W) -> head (B, B_a*(8+K), H/s, W/s) float32."""
+        """grid (B, C*D, H, W) -> head (B, B_a*(8+K+D), H/s, W/s) float32."""
         x = self.body(grid)
         # The 1x1 head is a sliver of the cost, and box offsets and logits keep float32 there.
         with full_precision(x.device.type):

@@ -269,11 +269,11 @@ class Pipeline:
         return self._vfe.run(None, {"voxels": vox.point_features, "num_points": vox.num_points})[0]
 
     def _head(self, vox: Voxels, features: np.ndarray) -> np.ndarray:
-        """3dnet.onnx: voxel features (V, C) + coords (V, 3) -> head (1, A*(8+K), H', W')."""
+        """3dnet.onnx: voxel features (V, C) + coords (V, 3) -> head (1, A*(8+K+D), H', W')."""
         return self._net.run(None, {"features": features, "coords": vox.coords})[0]
 
     def head(self, points: np.ndarray) -> np.ndarray:
-        """The raw head output (1, A*(8+K), H', W') of one cloud, for parity checks."""
+        """The raw head output (1, A*(8+K+D), H', W') of one cloud, for parity checks."""
         vox = voxelize(points, self.config)
         return self._head(vox, self._features(vox))
 

@@ -64,6 +64,12 @@ class Database:
         """(n,) int64 points of each object."""
         return np.diff(self.offsets)
 
+    def check_classes(self, classes: tuple[str, ...]) -> None:
+        """ValueError unless the database's class indices mean these classes (a config's)."""
+        if tuple(self.classes) != tuple(classes):
+            raise ValueError(f"its classes {list(self.classes)} are not this run's "
+                             f"{list(classes)}")
+
     def object_points(self, i: int) -> np.ndarray:
         """(K, 4) float32 the points of object i, in its source frame."""
         return self.points[self.offsets[i]:self.offsets[i + 1]]
@@ -292,11 +298,7 @@ def paste_objects(points: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
     nothing = Pasted(points, boxes, classes, np.zeros(0, np.int64), np.zeros(0))
     if not any(config.train.gt_paste):
         return nothing
-    if tuple(database.classes) != tuple(config.classes):
-        raise ValueError(f"the database's classes {database.classes} are not the config's "
-                         f"{config.classes}")
-    if len(config.train.gt_paste) != len(config.classes):
-        raise ValueError("train.gt_paste needs one count per class")
+    database.check_classes(config.classes)  # (Config itself checks gt_paste's length)
     rows = _draw(database, rng, config)
     if not len(rows):
         return nothing

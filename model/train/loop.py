@@ -45,8 +45,6 @@ from yolo3d.model.train.targets import ignore_mask
 # always after the last epoch of a run): drawing takes about half a second, as long as a whole
 # epoch of a small run.
 PLOT_EVERY_S = 30.0
-VAL_KEYS = tuple(f"{m}_{r}_{d}" for m in ("bev", "3d") for r in ("R11", "R40")
-                 for d in ("easy", "moderate", "hard"))
 
 
 def lr_at(step: int, total: int, config: Config) -> float:
@@ -247,7 +245,7 @@ def _start(config: Config, opts: RunOptions) -> _Run:
             scaler.load_state_dict(state["scaler"])
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
-    per_rank = math.ceil(sum(len(d) for d in datasets) / world)
+    per_rank = math.ceil(sum(sizes) / world)
     steps_per_epoch = math.ceil(per_rank / config.train.batch_size)
     if opts.steps_per_epoch:
         steps_per_epoch = min(steps_per_epoch, opts.steps_per_epoch)
@@ -272,9 +270,10 @@ def _gt_database(path: Path, config: Config) -> Database:
                          f"of {', '.join(config.classes)} in --config, e.g. "
                          '{"train": {"gt_paste": [10, 8, 8]}}')
     database = load_database(path)
-    if tuple(database.classes) != tuple(config.classes):
-        raise ValueError(f"--gt-database {path}: its classes {list(database.classes)} are not "
-                         f"this run's {list(config.classes)}")
+    try:
+        database.check_classes(config.classes)
+    except ValueError as e:
+        raise ValueError(f"--gt-database {path}: {e}") from None
     return database
 
 

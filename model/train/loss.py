@@ -46,7 +46,7 @@ def yolo_loss(head: torch.Tensor, obj: torch.Tensor, box: torch.Tensor, cls: tor
     with direction bins. Returns `loss_terms(config)` by name."""
     pred = split_head(head, config).float()
     batch = head.shape[0]
-    o = pred[obj]  # (P, 8+K) responsible predictors
+    o = pred[obj]  # (P, 8+K+D) responsible predictors
     t = box[obj].to(o.dtype)
     conf = torch.sigmoid(pred[..., BOX_CODE])
     noobj = ~obj & ~ignore
