@@ -93,6 +93,7 @@ def calibration_inputs(vfe_path: Path, data: Path, config: Config, frames: int) 
     import onnxruntime as ort
 
     from yolo3d.model import kitti
+    from yolo3d.model.ground import level_points
     from yolo3d.model.voxelize import voxelize
 
     data = Path(data)
@@ -105,7 +106,8 @@ def calibration_inputs(vfe_path: Path, data: Path, config: Config, frames: int) 
     vfe = ort.InferenceSession(str(vfe_path), providers=["CPUExecutionProvider"])
     feeds = []
     for fid in ids:
-        v = voxelize(kitti.read_velodyne(kitti.FramePaths(data, fid).velodyne), config)
+        points = kitti.read_velodyne(kitti.FramePaths(data, fid).velodyne)
+        v = voxelize(level_points(points, config)[0], config)
         features = vfe.run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
         feeds.append({"features": features, "coords": v.coords})
     return feeds

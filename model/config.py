@@ -66,6 +66,10 @@ class TrainConfig:
     scale: tuple[float, float] = (0.95, 1.05)
     object_shift: float = 0.25  # m, std of the per-object xy jitter
     object_rotation: float = math.pi / 20  # per-object rotation uniform in [-r, r]
+    # Another road and another mounting (docs/training.md): the whole cloud raised by a normal
+    # shift of this std, and tilted about the sensor's x and y axes, each uniform in [-t, t].
+    z_shift: float = 0.0  # m
+    tilt: float = 0.0  # rad
     # Ground-truth sampling (model/train/gt_database.py, docs/training.md): objects of a
     # database pasted into each training frame before augmentation.
     gt_paste: tuple[int, ...] = ()  # objects to try per class of Config.classes; () or 0s: off
@@ -118,6 +122,13 @@ class Config:
     nms_iou: float = 0.5
     # The sensor the model expects (KITTI: HDL-64E mounted 1.73 m above the road).
     sensor_height: float = 1.73
+    # Heights from the road (model/ground.py): fit the ground plane to each cloud and level it
+    # to a flat road sensor_height below the sensor before voxelizing, in training and serving.
+    level_ground: bool = False
+    ground_cell: float = 4.0  # m, BEV cell whose lowest point is a ground candidate
+    ground_inlier: float = 0.2  # m, a candidate this close to the plane refits it
+    ground_max_slope: float = 0.1  # |dz/dx|, |dz/dy| of the plane (10 %)
+    ground_min_cells: int = 10  # fewer candidates: the flat road
     reflectance_range: tuple[float, float] = (0.0, 1.0)
     seed: int = 0
     train: TrainConfig = TrainConfig()
@@ -142,7 +153,14 @@ class Config:
             raise ValueError(f"no anchor for classes {sorted(missing)}")
         if self.max_points_per_voxel < 1 or self.max_voxels < 1:
             raise ValueError("max_points_per_voxel and max_voxels must be >= 1")
+        if (self.ground_cell <= 0 or self.ground_inlier <= 0 or self.ground_max_slope < 0
+                or self.ground_min_cells < 3):
+            raise ValueError("ground_cell, ground_inlier must be > 0, ground_max_slope >= 0 and "
+                             "ground_min_cells >= 3 (a plane needs three points)")
         t = self.train
+        if t.z_shift < 0 or not 0 <= t.tilt < math.pi / 4:
+            raise ValueError(f"train.z_shift must be >= 0 and 0 <= train.tilt < pi/4, got "
+                             f"{t.z_shift}, {t.tilt}")
         for name, ok in (("epochs", t.epochs >= 1), ("batch_size", t.batch_size >= 1),
                          ("lr", t.lr > 0), ("weight_decay", t.weight_decay >= 0),
                          ("warmup_fraction", 0 <= t.warmup_fraction < 1),

@@ -14,6 +14,7 @@ from torch import nn
 from yolo3d.model.checkpoint import model_from_checkpoint
 from yolo3d.model.coding import decode_candidates, make_anchors
 from yolo3d.model.config import Config
+from yolo3d.model.ground import level_points, restore_boxes
 from yolo3d.model.networks import with_batch_index
 from yolo3d.model.nms import Detections, select_detections
 from yolo3d.model.results import Detector, predict_split
@@ -45,6 +46,7 @@ def resolve_device(name: str | None, local_rank: int = 0) -> torch.device:
 def predict_points(model: nn.Module, points: np.ndarray, anchors: np.ndarray, config: Config,
                    device: torch.device, score_threshold: float) -> Detections:
     """points (N, 4) float32 -> Detections, with the PyTorch model (in eval mode)."""
+    points, plane = level_points(points, config)
     vox = voxelize(points, config)
     coords = with_batch_index(vox.coords, 0)
     head = model(torch.from_numpy(vox.point_features).to(device),
@@ -53,7 +55,9 @@ def predict_points(model: nn.Module, points: np.ndarray, anchors: np.ndarray, co
     # the same decoding and selection as the server's pipeline
     boxes, objectness, probs = decode_candidates(head[0].float().cpu().numpy(), anchors, config,
                                                  score_threshold)
-    return select_detections(boxes, objectness, probs, score_threshold, config.nms_iou)
+    det = select_detections(boxes, objectness, probs, score_threshold, config.nms_iou)
+    det.boxes = restore_boxes(det.boxes, plane, config)
+    return det
 
 
 def predict_frames(model: nn.Module, root: Path, frame_ids: list[str], config: Config,

@@ -26,6 +26,7 @@ import numpy as np
 from yolo3d.model import kitti
 from yolo3d.model.coding import decode_candidates, make_anchors
 from yolo3d.model.config import Config
+from yolo3d.model.ground import level_points, restore_boxes
 from yolo3d.model.nms import Detections, select_detections
 from yolo3d.model.results import detections_to_labels
 from yolo3d.model.voxelize import Voxels, voxelize
@@ -244,6 +245,7 @@ class Pipeline:
         Pipeline.options resolved."""
         cfg = self.config
         t0 = time.perf_counter()
+        points, plane = level_points(points, cfg)  # config.level_ground: timed as voxelize
         vox = voxelize(points, cfg)
         t1 = time.perf_counter()
         if len(vox.coords) == 0:  # nothing in range: no boxes, by definition, and no graph run
@@ -259,6 +261,7 @@ class Pipeline:
             det = select_detections(boxes, objectness, probs, options.score_threshold,
                                     options.nms_iou, max_detections=options.max_detections,
                                     classes=options.classes)
+            det.boxes = restore_boxes(det.boxes, plane, cfg)
             t4 = time.perf_counter()
             ms = {k: float(v) for k, v in zip(STAGES, np.diff([t0, t1, t2, t3, t4]) * 1e3)}
         labels = None if calib is None else detections_to_labels(det, cfg, calib, image_size)
@@ -274,7 +277,7 @@ class Pipeline:
 
     def head(self, points: np.ndarray) -> np.ndarray:
         """The raw head output (1, A*(8+K+D), H', W') of one cloud, for parity checks."""
-        vox = voxelize(points, self.config)
+        vox = voxelize(level_points(points, self.config)[0], self.config)
         return self._head(vox, self._features(vox))
 
     def warmup(self, rounds: int = 2) -> None:

@@ -6,7 +6,9 @@ points and boxes together so that every box keeps exactly the points it had:
 - a global rotation about z, uniform in [-pi/4, pi/4];
 - a global scaling, uniform in [0.95, 1.05];
 - a small per-object jitter: each box with its points shifted and turned a little, skipped where
-  the moved box would take in points of the background or of another object.
+  the moved box would take in points of the background or of another object;
+- where the config asks (off by default): the whole cloud tilted a little about the sensor's x
+  and y axes and raised or lowered, as another road or another mounting would (model/ground.py).
 """
 from __future__ import annotations
 
@@ -42,6 +44,29 @@ def scale(points: np.ndarray, boxes: np.ndarray, factor: float):
     points, boxes = points.copy(), boxes.copy()
     points[:, :3] *= factor
     boxes[:, :6] *= factor
+    return points, boxes
+
+
+def tilt(points: np.ndarray, boxes: np.ndarray, pitch: float, roll: float):
+    """Turn the cloud about the sensor's y axis by `pitch` and its x axis by `roll` (radians).
+
+    Box centres turn with the points; the boxes stay upright with their yaw, as labels do on a
+    slope (at the few degrees this is for, a box's corner moves by under 5 cm)."""
+    cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    # x' = R_y(pitch) R_x(roll) x: a point ahead rises with a positive pitch
+    turn = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]]) @ \
+        np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    points, boxes = points.copy(), boxes.copy()
+    points[:, :3] = points[:, :3] @ turn.T.astype(points.dtype)
+    boxes[:, :3] = boxes[:, :3] @ turn.T.astype(boxes.dtype)
+    return points, boxes
+
+
+def shift_z(points: np.ndarray, boxes: np.ndarray, dz: float):
+    """Raise the cloud and its boxes by dz metres (a sensor mounted dz lower)."""
+    points, boxes = points.copy(), boxes.copy()
+    points[:, 2] += dz
+    boxes[:, 2] += dz
     return points, boxes
 
 
@@ -86,4 +111,9 @@ def augment(points: np.ndarray, boxes: np.ndarray, rng: np.random.Generator,
         points, boxes = flip_y(points, boxes)
     points, boxes = rotate_z(points, boxes, rng.uniform(-config.rotation, config.rotation))
     points, boxes = scale(points, boxes, rng.uniform(*config.scale))
+    # Drawn only when asked for, so that a config without them augments exactly as before.
+    if config.tilt > 0:
+        points, boxes = tilt(points, boxes, *rng.uniform(-config.tilt, config.tilt, 2))
+    if config.z_shift > 0:
+        points, boxes = shift_z(points, boxes, rng.normal(0.0, config.z_shift))
     return points, boxes

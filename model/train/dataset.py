@@ -14,6 +14,7 @@ import torch
 
 from yolo3d.model.coding import make_anchors
 from yolo3d.model.config import Config
+from yolo3d.model.ground import level_boxes, level_points
 from yolo3d.model.networks import with_batch_index
 from yolo3d.model.train.augment import augment
 from yolo3d.model.train.frames import load_frame
@@ -62,6 +63,8 @@ class KittiDataset(torch.utils.data.Dataset):
                                             rng.spawn(1)[0], self.config)
                 boxes = np.concatenate([gt, frame.ignore])
             points, boxes = augment(points, boxes, rng, self.config.train)
+        points, plane = level_points(points, self.config)  # as served (config.level_ground)
+        boxes = level_boxes(boxes, plane, self.config)
         gt, ignore = boxes[: len(gt)], boxes[len(gt):]
         vox = voxelize(points, self.config)
         t = assign_targets(gt, classes, self.anchors, self.config)

@@ -76,3 +76,29 @@ def test_empty_boxes():
     pts = np.zeros((5, 4), np.float32)
     p, b = aug.augment(pts, np.zeros((0, 7)), np.random.default_rng(0))
     assert p.shape == (5, 4) and b.shape == (0, 7)
+
+
+def test_tilt_and_raise_move_points_and_boxes_as_one_rigid_cloud(kitti_root):
+    """Another road and another mounting: the cloud turns about the sensor and rises; every
+    point keeps its distance from the others, box centres move with their points, and a
+    config without them draws exactly what it drew before."""
+    from dataclasses import replace
+
+    from yolo3d.model.config import TrainConfig
+
+    pts, boxes = _real(kitti_root, SAMPLE_IDS[1])
+    turned, turned_boxes = aug.tilt(pts, boxes, 0.02, -0.01)
+    np.testing.assert_allclose(np.linalg.norm(turned[:, :3], axis=1),
+                               np.linalg.norm(pts[:, :3], axis=1), rtol=1e-5)
+    np.testing.assert_allclose(turned_boxes[:, 3:], boxes[:, 3:])  # sizes and yaw unchanged
+    far = pts[:, 0] > 30
+    assert np.median(turned[far, 2] - pts[far, 2]) > 0.5  # pitching up raises what is ahead
+    raised, raised_boxes = aug.shift_z(pts, boxes, 0.25)
+    np.testing.assert_allclose(raised[:, 2] - pts[:, 2], 0.25, atol=1e-6)
+    np.testing.assert_allclose(raised_boxes[:, 2] - boxes[:, 2], 0.25, atol=1e-6)
+    plain = aug.augment(pts, boxes, np.random.default_rng(3), TrainConfig())
+    shifted = aug.augment(pts, boxes, np.random.default_rng(3), replace(TrainConfig(), z_shift=0.2))
+    np.testing.assert_array_equal(shifted[0][:, [0, 1, 3]], plain[0][:, [0, 1, 3]])
+    dz = shifted[0][:, 2] - plain[0][:, 2]
+    assert abs(dz.mean()) > 1e-3 and np.ptp(dz) < 1e-5
+    np.testing.assert_allclose(shifted[1][:, 2] - plain[1][:, 2], dz.mean(), atol=1e-5)

@@ -1,0 +1,139 @@
+"""Grouped k-fold over the real frames' drives: one row a recipe, the ablation of issue 16.
+
+For each recipe and fold it trains on the fold's training drives (``yolo3d train``), predicts
+the fold's validation drives (``yolo3d predict``) and evaluates them (``yolo3d eval``). Every
+real frame is then predicted by a model that never saw its drive, so the folds' predictions
+also pool into one out-of-fold evaluation over all frames, which is far steadier than any one
+fold's handful of pedestrians. Prints, per recipe, the pooled AP and the folds' mean and spread.
+
+    python benchmarks/real_kfold.py --recipes finetune database --out runs/kfold
+
+Resumable: a fold whose predictions exist is skipped, a training run with a last.pt resumes.
+Set OMP_NUM_THREADS=1 to run two of these side by side on two cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+YOLO3D = [sys.executable, "-m", "yolo3d.cli"]
+SHIPPED = ROOT / "checkpoints" / "default_fast" / "last.pt"
+
+# Cumulative: each row adds one lever to the row above it (config layers as JSON).
+RECIPES: dict[str, dict] = {
+    "synthetic": {"train": False},
+    "real": {"init": False, "config": {}},
+    "finetune": {"config": {}},
+    "database": {"database": True, "config": {"train": {"gt_paste": [10, 8, 8]}}},
+    "direction": {"database": True,
+                  "config": {"direction_bins": 2, "train": {"gt_paste": [10, 8, 8]}}},
+    "height": {"database": True,
+               "config": {"direction_bins": 2, "level_ground": True,
+                          "train": {"gt_paste": [10, 8, 8], "z_shift": 0.1, "tilt": 0.02}}},
+}
+SHOWN = [("Car", "bbox"), ("Car", "bev"), ("Car", "3d"), ("Car", "aos"),
+         ("Pedestrian", "bev"), ("Pedestrian", "3d"), ("Cyclist", "bev"), ("Cyclist", "3d")]
+
+
+def run(args: list, log: Path) -> None:
+    with log.open("a") as out:
+        subprocess.run(["nice", "-n", "10", *map(str, args)], check=True, stdout=out,
+                       stderr=subprocess.STDOUT, cwd=ROOT)
+
+
+def fold_model(name: str, recipe: dict, fold: Path, out: Path, opts) -> Path:
+    """Train one fold (or resume it); returns the checkpoint to predict with."""
+    if recipe.get("train", True) is False:
+        return SHIPPED
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "log.txt"
+    args = [*YOLO3D, "train", "--data", opts.data, "--train-split", fold / "train.txt",
+            "--val-split", fold / "val.txt", "--epochs", opts.epochs, "--val-every", 1000,
+            "--seed", opts.seed, "--out", out, "--quiet"]
+    if recipe.get("init", True):
+        args += ["--init", SHIPPED]
+    if recipe.get("database"):
+        database = fold / "gt_database.npz"
+        if not database.exists():
+            run([*YOLO3D, "gt-database", "--data", opts.data, "--split", fold / "train.txt",
+                 "--out", database], log)
+        args += ["--gt-database", database]
+    config = out / "recipe.json"
+    config.write_text(json.dumps(recipe.get("config", {})))
+    args += ["--config", config]
+    if (out / "last.pt").exists():
+        args.append("--resume")
+    run(args, log)
+    return out / "last.pt"
+
+
+def evaluate(pred: Path, split: Path, out: Path, opts) -> dict:
+    run([*YOLO3D, "eval", "--gt", opts.data, "--pred", pred, "--split", split,
+         "--json", out], out.with_suffix(".log"))
+    return json.loads(out.read_text())["ap"]["strict"]
+
+
+def recipe_row(name: str, opts) -> dict:
+    recipe = RECIPES[name]
+    base = Path(opts.out) / name
+    folds = sorted(Path(opts.folds).glob("fold*"))
+    per_fold = []
+    pooled = base / "oof"
+    pooled.mkdir(parents=True, exist_ok=True)
+    for fold in folds:
+        work = base / fold.name
+        pred = work / "val"
+        if not (work / "done").exists():
+            work.mkdir(parents=True, exist_ok=True)
+            checkpoint = fold_model(name, recipe, fold, work, opts)
+            shutil.rmtree(pred, ignore_errors=True)
+            run([*YOLO3D, "predict", "--checkpoint", checkpoint, "--data", opts.data,
+                 "--split", fold / "val.txt", "--out", pred, "--device", "cpu"],
+                work / "predict.log")
+            (work / "done").touch()
+        for file in pred.glob("*.txt"):
+            shutil.copy(file, pooled / file.name)
+        per_fold.append(evaluate(pred, fold / "val.txt", work / "eval.json", opts))
+    every = base / "all.txt"
+    every.write_text("".join((f / "val.txt").read_text() for f in folds))
+    return {"pooled": evaluate(pooled, every, base / "oof_eval.json", opts),
+            "folds": per_fold}
+
+
+def ap(table: dict, cls: str, kind: str) -> float:
+    return table.get(cls, {}).get(kind, {}).get("R40", {}).get("moderate", float("nan"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
+    parser.add_argument("--data", default=str(ROOT.parent / "shared" / "kitti_real"))
+    parser.add_argument("--folds", default="runs/folds3",
+                        help="yolo3d split's output folder (fold0, fold1, ...)")
+    parser.add_argument("--out", default="runs/kfold")
+    parser.add_argument("--epochs", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=0)
+    opts = parser.parse_args()
+    rows = {name: recipe_row(name, opts) for name in opts.recipes}
+    Path(opts.out, "summary.json").write_text(json.dumps(rows, indent=1))
+    head = " | ".join(f"{c[:3]} {k}" for c, k in SHOWN)
+    print(f"strict, R40, moderate; pooled out-of-fold (fold mean +- spread)\n"
+          f"| recipe | {head} |\n|---|" + "---:|" * len(SHOWN))
+    for name, row in rows.items():
+        cells = []
+        for cls, kind in SHOWN:
+            values = [ap(f, cls, kind) for f in row["folds"]]
+            cells.append(f"{ap(row['pooled'], cls, kind):.1f} ({statistics.mean(values):.1f}"
+                         f" +- {statistics.pstdev(values):.1f})")
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""The road under the sensor: a plane fitted to a cloud, and heights measured from it (NumPy).
+
+The network reads absolute heights: a box's z is learnt as "1.0 m below the sensor". A road
+that climbs 0.5 m over 40 m, or a sensor mounted 10 cm higher than KITTI's, moves every box in
+z. With `config.level_ground`, the pipeline first fits the ground plane z = a x + b y + c to the
+cloud, then re-measures every height from that plane, as if the sensor sat `sensor_height`
+above a flat road: z' = z - (a x + b y + c) - sensor_height. The network sees levelled points
+(in training, levelled labels too), and its boxes are put back on the real road afterwards.
+Training, `yolo3d predict` and the server call the same two functions, so they cannot differ.
+
+The fit: the lowest point of each `ground_cell` x `ground_cell` BEV cell is a ground candidate
+(a cell under a car or a wall still has road at its foot, and the few that do not are outliers);
+a least-squares plane through them is refitted on the candidates near it, a few times, in a
+band that narrows to `ground_inlier`, starting from a level road at the candidates' median. Slopes are capped at
+`ground_max_slope`; with fewer than `ground_min_cells` candidates the flat road is kept.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from yolo3d.model.config import Config
+
+# The band around the last plane that a candidate must lie in to refit it, in units of
+# ground_inlier: wide at first, so that a slope the flat start misses by a metre at 50 m is
+# still caught, then narrow, so that the feet of walls and cars drop out.
+_BANDS = (3.0, 1.5, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class Plane:
+    """z = a x + b y + c in the LiDAR frame (metres)."""
+
+    a: float
+    b: float
+    c: float
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The road's z under each (x, y): arrays of one shape -> that shape."""
+        return self.a * x + self.b * y + self.c
+
+
+def flat_ground(config: Config) -> Plane:
+    """The road the model was trained for: flat, sensor_height below the sensor."""
+    return Plane(0.0, 0.0, -config.sensor_height)
+
+
+def fit_ground(points: np.ndarray, config: Config) -> Plane:
+    """points (N, >=3) -> the ground Plane (the flat road where too little of it is seen).
+
+    Only points inside the config's x / y range count, at any height, non-finite ones never."""
+    flat = flat_ground(config)
+    if len(points) == 0:
+        return flat
+    pts = np.asarray(points, dtype=np.float32)
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    (x0, x1), (y0, y1), cell = config.x_range, config.y_range, config.ground_cell
+    # NaN fails every comparison; abs(z) < 1 km also drops the infinities.
+    keep = np.flatnonzero((x >= x0) & (x < x1) & (y >= y0) & (y < y1) & (np.abs(z) < 1e3))
+    x, y, z = x[keep], y[keep], z[keep]
+    cols = int(np.ceil((x1 - x0) / cell))
+    rows = int(np.ceil((y1 - y0) / cell))
+    index = (np.minimum(((y - y0) * (1 / cell)).astype(np.int64), rows - 1) * cols
+             + np.minimum(((x - x0) * (1 / cell)).astype(np.int64), cols - 1))
+    lowest = np.full(rows * cols, np.inf, dtype=np.float32)
+    np.minimum.at(lowest, index, z)
+    # The lowest point's own x, y: the cell centre would tilt the plane at the cloud's edge.
+    at = np.full(rows * cols, -1, dtype=np.int64)
+    is_lowest = np.flatnonzero(z == lowest[index])
+    at[index[is_lowest]] = is_lowest
+    at = at[at >= 0]
+    cand = np.column_stack([x[at], y[at], z[at]]).astype(np.float64)
+    if len(cand) < config.ground_min_cells:
+        return flat
+    design = np.column_stack([cand[:, 0], cand[:, 1], np.ones(len(cand))])
+    # From the flat road: on the 92 real frames a start at the candidates' median or their
+    # commonest height let walls and kerbs win more often (cars' bottoms 9 and 6 cm off the
+    # plane at the median, 34 and 26 at the 90th percentile, against 5 and 19 from flat).
+    coef = np.array([flat.a, flat.b, flat.c])
+    for band in _BANDS:
+        inlier = np.abs(design @ coef - cand[:, 2]) < band * config.ground_inlier
+        if inlier.sum() < config.ground_min_cells:
+            return flat
+        coef = np.linalg.lstsq(design[inlier], cand[inlier, 2], rcond=None)[0]
+    a, b = np.clip(coef[:2], -config.ground_max_slope, config.ground_max_slope)
+    if (a, b) != tuple(coef[:2]):  # capped: the offset refitted under the capped slopes
+        inlier = np.abs(design @ np.array([a, b, 0.0]) + coef[2] - cand[:, 2]) < config.ground_inlier
+        coef[2] = np.mean(cand[inlier, 2] - a * cand[inlier, 0] - b * cand[inlier, 1]) \
+            if inlier.any() else coef[2]
+    return Plane(float(a), float(b), float(coef[2]))
+
+
+def level_points(points: np.ndarray, config: Config) -> tuple[np.ndarray, Plane]:
+    """points (N, >=3) -> (a levelled copy (N, >=3) float32, the Plane it was levelled by).
+
+    Without `config.level_ground` the points come back as they are (no copy) with the flat
+    road, so the caller never branches."""
+    if not config.level_ground:
+        return points, flat_ground(config)
+    plane = fit_ground(points, config)
+    out = np.array(points, dtype=np.float32)
+    out[:, 2] -= (plane.height(out[:, 0], out[:, 1]) + config.sensor_height).astype(np.float32)
+    return out, plane
+
+
+def level_boxes(boxes: np.ndarray, plane: Plane, config: Config) -> np.ndarray:
+    """LiDAR boxes (M, 7) on the real road -> copies measured from the levelled road (the
+    boxes themselves without `config.level_ground`)."""
+    if not config.level_ground:
+        return boxes
+    out = np.array(boxes, dtype=np.float32).reshape(-1, 7)
+    out[:, 2] -= plane.height(out[:, 0], out[:, 1]) + config.sensor_height
+    return out
+
+
+def restore_boxes(boxes: np.ndarray, plane: Plane, config: Config) -> np.ndarray:
+    """The inverse of level_boxes: levelled LiDAR boxes (M, 7) -> boxes on the real road."""
+    if not config.level_ground:
+        return boxes
+    out = np.array(boxes, dtype=np.float32).reshape(-1, 7)
+    out[:, 2] += plane.height(out[:, 0], out[:, 1]) + config.sensor_height
+    return out
