@@ -80,27 +80,33 @@ def evaluate(pred: Path, split: Path, out: Path, opts) -> dict:
     return json.loads(out.read_text())["ap"]["strict"]
 
 
-def recipe_row(name: str, opts) -> dict:
+def recipe_row(name: str, opts) -> dict | None:
+    """Train and predict the recipe's folds (those of --train-only), then evaluate; None while
+    some fold is not done yet (another process has it)."""
     recipe = RECIPES[name]
     base = Path(opts.out) / name
     folds = sorted(Path(opts.folds).glob("fold*"))
-    per_fold = []
-    pooled = base / "oof"
-    pooled.mkdir(parents=True, exist_ok=True)
     for fold in folds:
         work = base / fold.name
-        pred = work / "val"
-        if not (work / "done").exists():
-            work.mkdir(parents=True, exist_ok=True)
-            checkpoint = fold_model(name, recipe, fold, work, opts)
-            shutil.rmtree(pred, ignore_errors=True)
-            run([*YOLO3D, "predict", "--checkpoint", checkpoint, "--data", opts.data,
-                 "--split", fold / "val.txt", "--out", pred, "--device", "cpu"],
-                work / "predict.log")
-            (work / "done").touch()
-        for file in pred.glob("*.txt"):
+        if (work / "done").exists() or (opts.train_only and fold.name not in opts.train_only):
+            continue
+        work.mkdir(parents=True, exist_ok=True)
+        checkpoint = fold_model(name, recipe, fold, work, opts)
+        shutil.rmtree(work / "val", ignore_errors=True)
+        run([*YOLO3D, "predict", "--checkpoint", checkpoint, "--data", opts.data,
+             "--split", fold / "val.txt", "--out", work / "val", "--device", "cpu"],
+            work / "predict.log")
+        (work / "done").touch()
+    if not all((base / fold.name / "done").exists() for fold in folds):
+        return None
+    pooled = base / "oof"
+    pooled.mkdir(parents=True, exist_ok=True)
+    per_fold = []
+    for fold in folds:
+        for file in (base / fold.name / "val").glob("*.txt"):
             shutil.copy(file, pooled / file.name)
-        per_fold.append(evaluate(pred, fold / "val.txt", work / "eval.json", opts))
+        per_fold.append(evaluate(base / fold.name / "val", fold / "val.txt",
+                                 base / fold.name / "eval.json", opts))
     every = base / "all.txt"
     every.write_text("".join((f / "val.txt").read_text() for f in folds))
     return {"pooled": evaluate(pooled, every, base / "oof_eval.json", opts),
@@ -109,6 +115,13 @@ def recipe_row(name: str, opts) -> dict:
 
 def ap(table: dict, cls: str, kind: str) -> float:
     return table.get(cls, {}).get(kind, {}).get("R40", {}).get("moderate", float("nan"))
+
+
+def cell(row: dict, cls: str, kind: str) -> str:
+    """'pooled (fold mean +- spread)' of one AP."""
+    values = [ap(f, cls, kind) for f in row["folds"]]
+    return (f"{ap(row['pooled'], cls, kind):.1f} ({statistics.mean(values):.1f} +- "
+            f"{statistics.pstdev(values):.1f})")
 
 
 def main() -> None:
@@ -120,19 +133,27 @@ def main() -> None:
     parser.add_argument("--out", default="runs/kfold")
     parser.add_argument("--epochs", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--train-only", nargs="+", metavar="FOLD",
+                        help="train just these folds (fold0 ...), to share a recipe between "
+                             "processes; the row is printed by a run that finds them all done")
+    parser.add_argument("--detail", choices=list(RECIPES),
+                        help="also every class and metric of this recipe")
     opts = parser.parse_args()
     rows = {name: recipe_row(name, opts) for name in opts.recipes}
+    rows = {name: row for name, row in rows.items() if row is not None}
     Path(opts.out, "summary.json").write_text(json.dumps(rows, indent=1))
     head = " | ".join(f"{c[:3]} {k}" for c, k in SHOWN)
     print(f"strict, R40, moderate; pooled out-of-fold (fold mean +- spread)\n"
           f"| recipe | {head} |\n|---|" + "---:|" * len(SHOWN))
     for name, row in rows.items():
-        cells = []
-        for cls, kind in SHOWN:
-            values = [ap(f, cls, kind) for f in row["folds"]]
-            cells.append(f"{ap(row['pooled'], cls, kind):.1f} ({statistics.mean(values):.1f}"
-                         f" +- {statistics.pstdev(values):.1f})")
-        print(f"| {name} | " + " | ".join(cells) + " |")
+        print(f"| {name} | " + " | ".join(cell(row, c, k) for c, k in SHOWN) + " |")
+    if opts.detail in rows:
+        kinds = ("bbox", "bev", "3d", "aos")
+        print(f"\n{opts.detail}, every class\n| class | " + " | ".join(kinds) + " |\n|---|"
+              + "---:|" * len(kinds))
+        for cls in ("Car", "Pedestrian", "Cyclist"):
+            print(f"| {cls} | " + " | ".join(cell(rows[opts.detail], cls, k) for k in kinds)
+                  + " |")
 
 
 if __name__ == "__main__":

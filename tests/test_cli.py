@@ -81,3 +81,37 @@ def test_several_data_sets_reach_the_run(monkeypatch, tmp_path):
     main(["train", "--data", "one", "--out", str(tmp_path / "o")])
     assert (seen["opts"].data_roots, seen["opts"].train_split, seen["opts"].mix) == \
         ([Path("one")], "train", None)
+
+
+# Real frames whose labels hold a Tram (000016, 000018), a Person_sitting (000177), DontCare
+# regions (all but a few), and cars beside the camera's view (006970, 002834).
+REAL_FRAMES = ("000001", "000016", "000018", "000177", "002834", "006970")
+
+
+def test_predict_and_eval_on_the_real_set(kitti_real_root, tmp_path):
+    """The shipped bundle through `yolo3d predict` and `yolo3d eval` on real frames, as a user
+    runs them: a result file per frame, boxes inside the image, all three classes evaluated and
+    the other types of the labels ignored; the cars are found (a broken frame transform or
+    calibration gives a Car AP near 0)."""
+    import json
+
+    split = tmp_path / "frames.txt"
+    split.write_text("\n".join(REAL_FRAMES) + "\n")
+    out = tmp_path / "results"
+    r = _yolo3d("predict", "--data", str(kitti_real_root), "--split", str(split), "--out",
+                str(out), "--provider", "cpu")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.stem for p in out.glob("*.txt")) == sorted(REAL_FRAMES)
+    lines = [line.split() for p in out.glob("*.txt") for line in p.read_text().splitlines()]
+    assert len(lines) > 10 and {len(line) for line in lines} == {16}
+    assert {line[0] for line in lines} <= {"Car", "Pedestrian", "Cyclist"}
+    boxes = [[float(v) for v in line[4:8]] for line in lines]
+    assert all(0 <= x0 <= x1 <= 1242 and 0 <= y0 <= y1 <= 375 for x0, y0, x1, y1 in boxes)
+    r = _yolo3d("eval", "--gt", str(kitti_real_root), "--pred", str(out), "--split", str(split),
+                "--json", str(tmp_path / "eval.json"))
+    assert r.returncode == 0, r.stderr
+    result = json.loads((tmp_path / "eval.json").read_text())
+    assert set(result["ap"]["strict"]) == {"Car", "Pedestrian", "Cyclist"}
+    assert result["num_valid_gt"]["Car"]["moderate"] >= 10
+    assert result["ap"]["strict"]["Car"]["bbox"]["R40"]["moderate"] > 30
+    assert "Car AP_R40@0.70, 0.70, 0.70" in r.stdout
