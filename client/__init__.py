@@ -22,7 +22,7 @@ _EXPORTS = {
     "DetectResponse": "yolo3d.client.models", "Detection": "yolo3d.client.models",
     "CameraBox": "yolo3d.client.models", "PointCounts": "yolo3d.client.models",
     "Timings": "yolo3d.client.models",
-    "ModelRef": "yolo3d.client.models",
+    "ModelRef": "yolo3d.client.models", "InputInfo": "yolo3d.client.models",
 }
 __all__ = list(_EXPORTS)
 

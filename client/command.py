@@ -1,4 +1,9 @@
-"""`yolo3d detect FILE.bin [FILE ...] --url URL`: point clouds to a running yolo3d server.
+"""`yolo3d detect FILE [FILE ...] --url URL`: point clouds to a running yolo3d server.
+
+FILE is a KITTI .bin, a .pcd, .ply, .npy or .npz (the suffix says which; --input-format
+overrides it). Each file is sent as it is, with its format's media type, and the server reads
+it (client/payload.py says why); --show reads it here too, with the same reader
+(yolo3d.pointcloud), to draw it.
 
 The yolo3d CLI registers it with `add_parser(subparsers)`; `run(args)` does the work and returns
 the exit status: 0 done, 2 the user's mistake (a missing file, a request the server refuses with
@@ -23,11 +28,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from yolo3d import drawing
+from yolo3d import drawing, pointcloud, sensor_frame
 
 if TYPE_CHECKING:
     from yolo3d.client.sdk import Yolo3DClient
-    from yolo3d.client.models import Detection, DetectResponse
+    from yolo3d.client.models import Detection, DetectResponse, InputInfo
 
 FORMATS = ("table", "json", "kitti")
 CLASS_COLOURS = {"Car": "#e6194b", "Pedestrian": "#4363d8", "Cyclist": "#f58231"}
@@ -42,9 +47,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register `detect` on the yolo3d CLI's subparsers; the parser runs `run` (args.func)."""
     p = subparsers.add_parser(
         "detect", help="send point clouds to a running yolo3d server and print the detections",
-        description="Send KITTI .bin point clouds to a yolo3d server (`yolo3d serve`) and print "
-                    "the detected 3D boxes as a table, JSON or KITTI result lines.")
-    p.add_argument("files", nargs="+", metavar="FILE", help="point cloud .bin files (float32 rows)")
+        description="Send point clouds (KITTI .bin, .pcd, .ply, .npy, .npz) to a yolo3d server "
+                    "(`yolo3d serve`) and print the detected 3D boxes as a table, JSON or KITTI "
+                    "result lines.")
+    p.add_argument("files", nargs="+", metavar="FILE",
+                   help="point cloud files: .bin (KITTI float32 rows), .pcd, .ply, .npy or .npz, "
+                        "by suffix (any other suffix is read as a .bin)")
+    p.add_argument("--input-format", choices=pointcloud.FORMATS, default=None,
+                   help="read every FILE as this format, whatever its suffix")
     p.add_argument("--url", default=None,
                    help="the server, e.g. http://localhost:8000 (default: $YOLO3D_URL)")
     p.add_argument("--api-key", default=None,
@@ -69,9 +79,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-detections", type=int, default=None,
                    help="at most this many boxes per frame")
     p.add_argument("--point-dims", type=int, default=None,
-                   help="float32 columns per point in the files (default 4, KITTI's)")
-    p.add_argument("--reflectance-scale", type=float, default=None,
-                   help="the sensor's full-scale reflectance: 255 for 0..255 (default 1)")
+                   help="float32 columns per point in .bin files (default 4, KITTI's)")
+    p.add_argument("--reflectance-scale", type=_reflectance_scale, default=None, metavar="S",
+                   help="divide the reflectance by S: 'auto' (the default: 255 when the largest "
+                        "is above 1, else 1), 255 for a 0..255 sensor, 1 to keep it")
+    p.add_argument("--sensor-height", type=float, default=None, metavar="M",
+                   help="the sensor is level, M metres above the road (the model's: 1.73); the "
+                        "points move up by M - 1.73")
+    p.add_argument("--extrinsic", default=None, metavar="FILE",
+                   help="a 4x4 rigid transform sensor -> KITTI LiDAR frame, as text (4 rows of "
+                        "4 numbers) or .npy; not with --sensor-height")
     p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
                    help="camera image size for the 2D boxes of --calib (default 1242 375)")
     p.add_argument("--corners", action="store_true",
@@ -82,6 +99,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="extra attempts when the server is unreachable or busy (default 3)")
     p.set_defaults(func=run)
     return p
+
+
+def _reflectance_scale(text: str) -> str | float:
+    try:
+        return pointcloud.reflectance_option(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -99,9 +123,10 @@ def run(args: argparse.Namespace) -> int:
         # The output was piped into `head` and the reader left: nobody's mistake.
         sys.stderr.close()
         return 0
-    except (CommandError, OSError, ValueError, Yolo3DConnectionError) as e:
+    except (CommandError, OSError, ValueError, ImportError, Yolo3DConnectionError) as e:
         # OSError: a file that cannot be read or written (a missing --show folder's parent
-        # is created, an unwritable one is the user's to fix).
+        # is created, an unwritable one is the user's to fix). ValueError: also a file --show
+        # cannot read, a bad --extrinsic. ImportError: --show of a .pcd without pypcd4.
         return _fail(str(e), 2)
     except Yolo3DHTTPError as e:
         where = f"{args.files[e.item]}: " if e.item is not None else (
@@ -143,11 +168,16 @@ def _run(args: argparse.Namespace) -> int:
                                "overwrite each other")
     calibs = _calibs(args.calib, files)
     shows = _show_paths(args.show, files)
+    extrinsic = sensor_frame.load_extrinsic(args.extrinsic) if args.extrinsic else None
+    if extrinsic is not None and args.sensor_height is not None:
+        raise CommandError("give --sensor-height or --extrinsic, not both: the extrinsic's "
+                           "translation holds the sensor's height")
 
     options = dict(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                    classes=args.classes, max_detections=args.max_detections,
                    point_dims=args.point_dims, reflectance_scale=args.reflectance_scale,
-                   corners=args.corners)
+                   corners=args.corners, input_format=args.input_format,
+                   sensor_height=args.sensor_height, extrinsic=extrinsic)
     if args.image_size:
         options.update(image_width=args.image_size[0], image_height=args.image_size[1])
 
@@ -162,6 +192,9 @@ def _run(args: argparse.Namespace) -> int:
             close_bar()
         ranges = _model_ranges(client) if shows else None
 
+    for f, r in zip(files, results):
+        for note in (r.input.warnings if r.input else []):
+            print(f"yolo3d detect: warning: {f}: {note}", file=sys.stderr)
     if args.format == "table":
         print("\n\n".join(format_table(f, r) for f, r in zip(files, results)))
     elif args.format == "json":
@@ -172,7 +205,7 @@ def _run(args: argparse.Namespace) -> int:
         _write_kitti(files, results, Path(args.out_dir) if args.out_dir else None)
 
     for f, r, out in zip(files, results, shows):
-        points = _read_points(f, args.point_dims or 4)
+        points = _read_points(f, args.input_format, args.point_dims, r.input)
         render_bev(points, r.detections, out, ranges, title=f"{f.name}: {len(points)} points, "
                                                             f"{len(r.detections)} detections")
         print(f"wrote {out}", file=sys.stderr)
@@ -233,7 +266,31 @@ def format_table(file: Path, r: DetectResponse) -> str:
                  f"(NaN/Inf), {p.received - p.kept - p.dropped_invalid} out of range; "
                  f"{r.voxels} voxels; {r.timings_ms.total:.1f} ms "
                  f"({r.model.name}, {r.model.runtime})")
+    if r.input is not None and _worth_a_line(r.input):
+        lines.append(format_input(r.input))
     return "\n".join(lines)
+
+
+def _worth_a_line(info: InputInfo) -> bool:
+    """Whether the read was more than a KITTI .bin taken as it is (that needs no line)."""
+    return (info.format != pointcloud.BIN or info.reflectance_scale != 1.0
+            or info.transform is not None or info.points_dropped > 0)
+
+
+def format_input(info: InputInfo) -> str:
+    """The table's line on how the server read a file, e.g. `input .pcd binary_compressed: x,
+    y, z from x, y, z; reflectance intensity / 255 (auto); 12 NaN/Inf rows dropped`."""
+    encoding = f" {info.encoding}" if info.encoding else ""
+    reflectance = (f"{info.reflectance_field} / {info.reflectance_scale:g}"
+                   if info.reflectance_field else "none (0)")
+    parts = [f"  input .{info.format}{encoding}: x, y, z from {', '.join(info.fields)}",
+             f"reflectance {reflectance}{' (auto)' if info.reflectance_scale_auto else ''}"]
+    if info.points_dropped:
+        parts.append(f"{info.points_dropped} NaN/Inf rows dropped")
+    if info.transform is not None:
+        parts.append(f"sensor height {info.sensor_height:g} m: z {info.transform[2][3]:+.2f} m"
+                     if info.sensor_height is not None else "extrinsic applied")
+    return "; ".join(parts)
 
 
 def kitti_lines(r: DetectResponse) -> list[str]:
@@ -265,9 +322,15 @@ def _write_kitti(files: list[Path], results: list[DetectResponse], out_dir: Path
             print(line)
 
 
-def _read_points(path: Path, point_dims: int) -> np.ndarray:
-    """A .bin -> points (N, point_dims) float32 (the server accepted it, so it divides)."""
-    return np.fromfile(path, dtype="<f4").reshape(-1, point_dims)
+def _read_points(path: Path, input_format: str | None, point_dims: int | None,
+                 info: InputInfo | None) -> np.ndarray:
+    """A file --show draws -> points (N, 4) float32 in the frame of the boxes: read as the
+    server read it (info.format), moved by the 4x4 it applied."""
+    fmt = info.format if info is not None else input_format
+    points, _ = pointcloud.read_cloud(path, fmt, point_dims=point_dims or
+                                      pointcloud.KITTI_BIN_COLUMNS)
+    transform = info.transform if info is not None else None
+    return sensor_frame.apply_transform(points, np.array(transform) if transform else None)
 
 
 def _model_ranges(client: Yolo3DClient) -> dict[str, tuple[float, float]] | None:

@@ -68,11 +68,28 @@ class ModelRef(BaseModel):
     runtime: str
 
 
+class InputInfo(BaseModel):
+    """How the server read the points (format, fields, reflectance divisor, NaN / Inf rows it
+    dropped) and the 4x4 it moved them by into the model's frame (None: none)."""
+
+    format: str
+    encoding: str | None = None  # PCD ascii / binary / binary_compressed, PLY ascii / binary_*
+    fields: list[str]  # read as x, y, z
+    reflectance_field: str | None = None  # None: none found, reflectance 0
+    reflectance_scale: float
+    reflectance_scale_auto: bool
+    points_dropped: int
+    sensor_height: float | None = None
+    transform: list[list[float]] | None = None  # 4x4, sensor -> the model's frame
+    warnings: list[str] = Field(default_factory=list)
+
+
 class DetectResponse(BaseModel):
-    """The answer of POST /v1/detect."""
+    """The answer of POST /v1/detect. `input` is None from a server older than the file formats."""
 
     detections: list[Detection]
     points: PointCounts
     voxels: int
     timings_ms: Timings
     model: ModelRef
+    input: InputInfo | None = None

@@ -1,6 +1,11 @@
 """What the clients send: a point cloud and a calib as the bytes and text of /v1/detect, its
 query string, and the request that carries them (built once, sent perhaps several times).
 
+A file is sent as it is on disk, with the media type of its format (yolo3d.pointcloud's
+MEDIA_TYPES: a .pcd as application/x-pcd, a .bin as application/octet-stream): the server is
+the one place that reads files, so the SDK, `yolo3d detect` and curl get the same reading, its
+answer says what was read, and a client needs neither pypcd4 nor plyfile to send one.
+
 Input that cannot be sent (a missing file, an array of the wrong shape) is refused here, before
 anything goes on the wire: ValueError, FileNotFoundError or TypeError."""
 from __future__ import annotations
@@ -13,12 +18,17 @@ from typing import Any
 
 import numpy as np
 
+from yolo3d import pointcloud, sensor_frame
 from yolo3d.client.models import API_VERSION
+from yolo3d.pointcloud import BIN, FORMATS, MEDIA_TYPES
 
-# What `detect` takes as a point cloud: a .bin path, the raw .bin bytes, or an (N, D) array.
+# What `detect` takes as a point cloud: a path (.bin, .pcd, .ply, .npy, .npz), a file's raw
+# bytes (a .bin's unless input_format says otherwise), or an (N, D) array.
 PointsInput = str | os.PathLike | bytes | bytearray | memoryview | np.ndarray
 # A KITTI calib: a file path, or the file's text (a str holding a newline, or bytes).
 CalibInput = str | os.PathLike | bytes
+# A sensor -> KITTI LiDAR extrinsic: a 4x4 array-like, or a file holding one (.npy or text).
+ExtrinsicInput = str | os.PathLike | np.ndarray | Sequence
 
 DETECT_PATH = f"/{API_VERSION}/detect"
 MODEL_PATH = f"/{API_VERSION}/model"
@@ -34,6 +44,50 @@ class _Request:
     content: bytes | None = None
     files: dict[str, tuple] | None = None
     headers: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CloudPayload:
+    """A point cloud as it goes out: the bytes, the point_dims to send (None: the server's
+    default, and for every format but .bin), a file name and the media type."""
+
+    body: bytes
+    point_dims: int | None
+    name: str
+    media_type: str
+
+
+def cloud_payload(points_or_path: PointsInput, input_format: str | None = None,
+                  point_dims: int | None = None) -> CloudPayload:
+    """A path, bytes or an array -> what is sent. A path's format is input_format, else its
+    suffix's (an unknown suffix is a KITTI .bin, as every path was before the other formats);
+    bytes are a .bin unless input_format says otherwise; an array always goes as .bin rows.
+    point_dims (float32 columns) is for a .bin only."""
+    if input_format is not None and input_format not in FORMATS:
+        raise ValueError(f"input_format must be one of {', '.join(FORMATS)}, got {input_format!r}")
+    if isinstance(points_or_path, np.ndarray):
+        if input_format not in (None, BIN):
+            raise ValueError(f"input_format={input_format!r}: an array is sent as float32 rows "
+                             "(a .bin); input_format is for files and their bytes")
+        body, dims, name = points_payload(points_or_path, point_dims)
+        return CloudPayload(body, dims, name, MEDIA_TYPES[BIN])
+    fmt = input_format
+    if fmt is None and isinstance(points_or_path, (str, os.PathLike)):
+        fmt = pointcloud.format_of_path(points_or_path)
+    fmt = fmt or BIN
+    if fmt != BIN and point_dims is not None:
+        raise ValueError(f"point_dims is for the float32 rows of a .bin; a .{fmt} names its "
+                         "own fields")
+    body, dims, name = points_payload(points_or_path, point_dims)
+    return CloudPayload(body, dims, name, MEDIA_TYPES[fmt])
+
+
+def extrinsic_param(extrinsic: ExtrinsicInput) -> str:
+    """A 4x4 array-like, or a file holding one -> the `extrinsic` query value (16 numbers,
+    row-major). ValueError (not 4x4, not rigid) or FileNotFoundError before anything is sent."""
+    if isinstance(extrinsic, (str, os.PathLike)):
+        extrinsic = sensor_frame.load_extrinsic(extrinsic)
+    return sensor_frame.format_extrinsic(extrinsic)
 
 
 def points_payload(points_or_path: PointsInput, point_dims: int | None = None
@@ -91,11 +145,15 @@ def _bool(v: bool) -> str:
 
 def detect_params(*, score_threshold: float | None = None, nms_iou: float | None = None,
                   classes: str | Iterable[str] | None = None, max_detections: int | None = None,
-                  point_dims: int | None = None, reflectance_scale: float | None = None,
+                  point_dims: int | None = None, reflectance_scale: float | str | None = None,
                   corners: bool = False, image_width: int | None = None,
-                  image_height: int | None = None) -> dict[str, str]:
+                  image_height: int | None = None, sensor_height: float | None = None,
+                  extrinsic: ExtrinsicInput | None = None,
+                  input_format: str | None = None) -> dict[str, str]:
     """The query string of /v1/detect; options left as None are not sent (the server's defaults
-    apply). Ranges are checked by the server, which answers 422 with a sentence."""
+    apply). Ranges are checked by the server, which answers 422 with a sentence; an extrinsic
+    is checked here, as it is turned into its 16 numbers. input_format goes as `format`: the
+    Content-Type says it too, but a multipart part's file name would otherwise outweigh it."""
     if isinstance(classes, str):
         classes = [c.strip() for c in classes.split(",")]
     values: dict[str, Any] = {
@@ -105,21 +163,26 @@ def detect_params(*, score_threshold: float | None = None, nms_iou: float | None
         "reflectance_scale": reflectance_scale,
         "corners": _bool(True) if corners else None,
         "image_width": image_width, "image_height": image_height,
+        "sensor_height": sensor_height,
+        "extrinsic": extrinsic_param(extrinsic) if extrinsic is not None else None,
+        "format": input_format,
     }
     return {k: str(v) for k, v in values.items() if v is not None}
 
 
 def _detect_request(points_or_path: PointsInput, calib: CalibInput | None,
                     headers: dict[str, str], options: dict[str, Any]) -> _Request:
-    """One `detect` call (options: detect_params' keywords) -> its POST /v1/detect: the raw
-    points as the body, or, with a calib, both as a multipart upload."""
+    """One `detect` call (options: detect_params' keywords and input_format) -> its POST
+    /v1/detect: the points as the body, with their format's media type, or, with a calib, both
+    as a multipart upload (the points part typed the same)."""
     options = dict(options)
-    body, dims, name = points_payload(points_or_path, options.pop("point_dims", None))
-    params = detect_params(point_dims=dims, **options)
+    cloud = cloud_payload(points_or_path, options.get("input_format"),
+                          options.pop("point_dims", None))
+    params = detect_params(point_dims=cloud.point_dims, **options)
     if calib is None:
-        return _Request("POST", DETECT_PATH, params, content=body,
-                        headers={**headers, "Content-Type": "application/octet-stream"})
-    files = {"points": (name, body, "application/octet-stream"),
+        return _Request("POST", DETECT_PATH, params, content=cloud.body,
+                        headers={**headers, "Content-Type": cloud.media_type})
+    files = {"points": (cloud.name, cloud.body, cloud.media_type),
              "calib": ("calib.txt", calib_text(calib).encode("utf-8"), "text/plain")}
     return _Request("POST", DETECT_PATH, params, files=files, headers=dict(headers))
 

@@ -33,11 +33,14 @@ from yolo3d.client.payload import (
     DETECT_PATH,
     MODEL_PATH,
     CalibInput,
+    CloudPayload,
+    ExtrinsicInput,
     PointsInput,
     _detect_request,
     _per_item,
     _Request,
     calib_text,
+    cloud_payload,
     detect_params,
     points_payload,
 )
@@ -49,8 +52,8 @@ from yolo3d.client.retry import RETRY_STATUSES, retry_after_seconds, retry_delay
 __all__ = [
     "Yolo3DClient", "AsyncYolo3DClient",
     "Yolo3DError", "Yolo3DHTTPError", "Yolo3DConnectionError",
-    "PointsInput", "CalibInput", "ProgressCallback", "DETECT_PATH", "MODEL_PATH",
-    "points_payload", "calib_text", "detect_params",
+    "PointsInput", "CalibInput", "ExtrinsicInput", "ProgressCallback", "DETECT_PATH",
+    "MODEL_PATH", "points_payload", "cloud_payload", "CloudPayload", "calib_text", "detect_params",
     "RETRY_STATUSES", "retry_after_seconds", "retry_delay",
     "DetectResponse", "log",
 ]
@@ -102,17 +105,27 @@ class Yolo3DClient(_ConnectionPolicy):
     def detect(self, points_or_path: PointsInput, *, score_threshold: float | None = None,
                nms_iou: float | None = None, classes: str | Iterable[str] | None = None,
                max_detections: int | None = None, point_dims: int | None = None,
-               reflectance_scale: float | None = None, corners: bool = False,
+               reflectance_scale: float | str | None = None, corners: bool = False,
                calib: CalibInput | None = None, image_width: int | None = None,
-               image_height: int | None = None) -> DetectResponse:
+               image_height: int | None = None, input_format: str | None = None,
+               sensor_height: float | None = None,
+               extrinsic: ExtrinsicInput | None = None) -> DetectResponse:
         """Detect objects in one point cloud.
 
-        points_or_path: a KITTI .bin path, its raw bytes (float32 little-endian rows of
-            point_dims columns), or an array (N, D>=4) of x, y, z, reflectance[, extra columns]
-            in the LiDAR frame (D becomes point_dims).
+        points_or_path: a path to a .bin, .pcd, .ply, .npy or .npz (sent as it is, with its
+            format's media type: the server reads it), a file's raw bytes (a .bin's: float32
+            little-endian rows of point_dims columns, unless input_format names another), or
+            an array (N, D>=4) of x, y, z, reflectance[, extra columns] (D becomes point_dims).
+        input_format: bin, pcd, ply, npy or npz, for a path whose suffix says otherwise, or
+            bytes that are not a .bin.
         score_threshold [0, 1], nms_iou (0, 1], classes ("Car,Cyclist" or a list),
             max_detections >= 1: the server's defaults when None.
-        reflectance_scale: the sensor's full-scale reflectance (255 for 0..255 sensors).
+        reflectance_scale: "auto" (the server's default: 255 when the largest reflectance is
+            above 1, else 1) or the sensor's full scale (255 for 0..255, 1 to keep it).
+        sensor_height: metres from the road up to a level sensor (the model's is 1.73 m);
+            extrinsic: instead, a 4x4 rigid sensor -> KITTI LiDAR transform (an array, or an
+            .npy / text file). Boxes come back in the model's frame; `input.transform` of
+            the answer is the 4x4 applied.
         corners: also return each box's 8 corners (8, 3) in the LiDAR frame.
         calib: a KITTI calib (path or text): each detection then carries `camera` (the box in
             camera 2, and its KITTI result line); image_width/height size the 2D boxes.
@@ -122,7 +135,9 @@ class Yolo3DClient(_ConnectionPolicy):
         options = dict(score_threshold=score_threshold, nms_iou=nms_iou, classes=classes,
                        max_detections=max_detections, point_dims=point_dims,
                        reflectance_scale=reflectance_scale, corners=corners,
-                       image_width=image_width, image_height=image_height)
+                       image_width=image_width, image_height=image_height,
+                       input_format=input_format, sensor_height=sensor_height,
+                       extrinsic=extrinsic)
         resp = self._send(_detect_request(points_or_path, calib, self._headers, options))
         _check_response(resp)
         return _parse_detect(resp)
@@ -234,14 +249,18 @@ class AsyncYolo3DClient(_ConnectionPolicy):
     async def detect(self, points_or_path: PointsInput, *, score_threshold: float | None = None,
                      nms_iou: float | None = None, classes: str | Iterable[str] | None = None,
                      max_detections: int | None = None, point_dims: int | None = None,
-                     reflectance_scale: float | None = None, corners: bool = False,
+                     reflectance_scale: float | str | None = None, corners: bool = False,
                      calib: CalibInput | None = None, image_width: int | None = None,
-                     image_height: int | None = None) -> DetectResponse:
+                     image_height: int | None = None, input_format: str | None = None,
+                     sensor_height: float | None = None,
+                     extrinsic: ExtrinsicInput | None = None) -> DetectResponse:
         """As `Yolo3DClient.detect`; files are read in a worker thread, off the event loop."""
         options = dict(score_threshold=score_threshold, nms_iou=nms_iou, classes=classes,
                        max_detections=max_detections, point_dims=point_dims,
                        reflectance_scale=reflectance_scale, corners=corners,
-                       image_width=image_width, image_height=image_height)
+                       image_width=image_width, image_height=image_height,
+                       input_format=input_format, sensor_height=sensor_height,
+                       extrinsic=extrinsic)
         req = await asyncio.to_thread(_detect_request, points_or_path, calib, self._headers,
                                       options)
         resp = await self._send(req)

@@ -1,6 +1,7 @@
 """The HTTP service: FastAPI over one `Pipeline`.
 
-    POST /v1/detect   a .bin point cloud (raw body, or multipart with an optional KITTI calib)
+    POST /v1/detect   a point cloud: KITTI .bin, PCD, PLY, .npy or .npz (raw body, or multipart
+                      with an optional KITTI calib)
                       -> DetectResponse: boxes in the LiDAR frame, counts, stage timings
     GET  /v1/model    the bundle's manifest and the runtime serving it
     GET  /healthz     the process is alive

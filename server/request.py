@@ -1,5 +1,6 @@
 """A /v1/detect request, read: its query, its body (raw or multipart, with a byte cap and a
-deadline), its points and its calib. Each refusal is a ClientError with a sentence for the client.
+deadline), its points (a KITTI .bin, PCD, PLY, .npy or .npz, put into the model's frame) and its
+calib. Each refusal is a ClientError with a sentence for the client.
 """
 from __future__ import annotations
 
@@ -7,19 +8,24 @@ import asyncio
 import dataclasses
 import time
 
+from typing import Annotated, Literal
+
 import numpy as np
 from fastapi import Request
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, field_validator
 from starlette.datastructures import Headers
 from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect
 
+from yolo3d import pointcloud, sensor_frame
 from yolo3d.model import kitti
+from yolo3d.pointcloud import AUTO, BIN, FORMATS, CloudFileError, CloudInfo, CloudTooLarge
 from yolo3d.server.pipeline import DetectOptions, Pipeline
 from yolo3d.server.service import ClientError
 from yolo3d.server.settings import Settings
 
-FLOAT32_BYTES = 4
+FLOAT32_BYTES = pointcloud.FLOAT32_BYTES
+MULTIPART = "multipart/form-data"
 
 
 class DetectQuery(BaseModel):
@@ -33,16 +39,59 @@ class DetectQuery(BaseModel):
     nms_iou: float | None = Field(default=None, gt=0.0, le=1.0)
     classes: str | None = Field(default=None, description="comma-separated, e.g. Car,Cyclist")
     max_detections: int | None = Field(default=None, ge=1, le=10000)
+    format: Literal[FORMATS] | None = Field(
+        default=None, description="the points' file format; default: from the Content-Type (of "
+                                  "the body, or of the multipart 'points' part, else its file "
+                                  "name's suffix); application/octet-stream is a KITTI .bin")
     point_dims: int = Field(default=4, ge=4, le=16,
-                            description="float32 columns per point: 4 for KITTI (x, y, z, r), 5 "
-                                        "with a ring column; columns past the 4th are ignored")
-    reflectance_scale: float = Field(default=1.0, ge=1e-6, le=1e6,
-                                     description="the sensor's full-scale reflectance (255 for "
-                                                 "0..255); divided out to give the model 0..1")
+                            description="float32 columns per point of a .bin: 4 for KITTI (x, y, "
+                                        "z, r), 5 with a ring column; columns past the 4th are "
+                                        "ignored")
+    reflectance_scale: Literal[AUTO] | Annotated[float, Field(
+        ge=pointcloud.SCALE_RANGE[0], le=pointcloud.SCALE_RANGE[1])] = Field(
+        default=AUTO, description="divides the reflectance to give the model 0..1: 'auto' (255 "
+                                  "when the largest is above 1, else 1), or the sensor's full "
+                                  "scale (255 for 0..255, 1 to keep it)")
+    sensor_height: float | None = Field(
+        default=None, ge=sensor_frame.SENSOR_HEIGHT_RANGE[0],
+        le=sensor_frame.SENSOR_HEIGHT_RANGE[1],
+        description="metres from the road up to a level sensor; z moves by sensor_height minus "
+                    "the model's (KITTI's 1.73 m)")
+    extrinsic: str | None = Field(
+        default=None, description="4x4 rigid transform sensor -> KITTI LiDAR frame, 16 numbers "
+                                  "row-major, comma-separated; not with sensor_height")
     corners: bool = Field(default=False, description="add the 8 corners of each box")
     image_width: int = Field(default=kitti.DEFAULT_IMAGE_SIZE[0], ge=1, le=100000,
                              description="camera image size for 2D boxes (with a calib)")
     image_height: int = Field(default=kitti.DEFAULT_IMAGE_SIZE[1], ge=1, le=100000)
+
+    @field_validator("reflectance_scale", mode="before")
+    @classmethod
+    def _reflectance_scale(cls, value):
+        # One sentence for any bad value, rather than one error per member of the union.
+        return pointcloud.reflectance_option(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class Upload:
+    """What a detect request carried: the points' bytes, their media type (of the body, or of
+    the multipart 'points' part; None when the part had none) and file name (a part's), and the
+    calib text (None without a calib part)."""
+
+    data: bytes
+    media_type: str | None
+    filename: str | None = None
+    calib: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class CloudInput:
+    """The points as the pipeline gets them, how they were read, and the 4x4 (None: none) that
+    moved them into the model's frame."""
+
+    points: np.ndarray
+    info: CloudInfo
+    transform: np.ndarray | None
 
 
 def detect_options(query: DetectQuery, pipeline: Pipeline) -> DetectOptions:
@@ -83,8 +132,18 @@ async def _limited_stream(request: Request, settings: Settings):
         yield chunk
 
 
-async def read_upload(request: Request, settings: Settings) -> tuple[bytes, str | None]:
-    """-> (the points' bytes, the calib text or None), from a raw or a multipart body."""
+def input_transform(query: DetectQuery, pipeline: Pipeline) -> np.ndarray | None:
+    """sensor_height or extrinsic -> the 4x4 into the model's frame (None: neither), checked
+    before any upload is read: 422 for both at once or an extrinsic that is not rigid."""
+    try:
+        return sensor_frame.sensor_transform(query.sensor_height, query.extrinsic,
+                                             pipeline.config.sensor_height)
+    except ValueError as e:
+        raise ClientError(422, str(e)) from None
+
+
+async def read_upload(request: Request, settings: Settings) -> Upload:
+    """The points (and the calib, if any) of a raw or a multipart body."""
     length = request.headers.get("content-length")
     if length is not None:
         if not length.isdigit():
@@ -92,11 +151,11 @@ async def read_upload(request: Request, settings: Settings) -> tuple[bytes, str 
         if int(length) > settings.max_body_bytes:
             raise ClientError(413, f"request body of {length} bytes is over the limit of "
                                    f"{settings.max_body_bytes} bytes")
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if ctype == "application/octet-stream":
+    ctype = _media_type(request.headers.get("content-type"))
+    if ctype in pointcloud.FORMAT_OF_MEDIA_TYPE:
         chunks = [c async for c in _limited_stream(request, settings)]
-        return b"".join(chunks), None
-    if ctype == "multipart/form-data":
+        return Upload(b"".join(chunks), ctype)
+    if ctype == MULTIPART:
         parser = MultiPartParser(Headers(scope=request.scope), _limited_stream(request, settings),
                                  max_files=2, max_fields=2, max_part_size=settings.max_body_bytes)
         try:
@@ -111,25 +170,91 @@ async def read_upload(request: Request, settings: Settings) -> tuple[bytes, str 
             calib = form.get("calib")
             if calib is not None and not isinstance(calib, str):
                 calib = (await calib.read()).decode("utf-8", errors="replace")
-            return data, calib
+            return Upload(data, _media_type(points.content_type) or None, points.filename, calib)
         finally:
             await form.close()
-    raise ClientError(415, f"content type {ctype or 'none'!r}: send the .bin as "
-                           "application/octet-stream, or multipart/form-data with a 'points' file")
+    raise ClientError(415, f"content type {ctype or 'none'!r}: send the points as "
+                           f"{_media_list()}, or {MULTIPART} with a 'points' file")
+
+
+def _media_type(header: str | None) -> str:
+    """'Application/X-PCD; charset=x' -> 'application/x-pcd'; '' for none."""
+    return (header or "").split(";")[0].strip().lower()
+
+
+def _media_list() -> str:
+    names = [f"{media} ({'KITTI .bin' if fmt == BIN else '.' + fmt})"
+             for fmt, media in pointcloud.MEDIA_TYPES.items()]
+    return ", ".join(names[:-1]) + " or " + names[-1]
+
+
+def cloud_format(requested: str | None, upload: Upload) -> str:
+    """The format to read the points as: `format=` if given, else the media type's, else (a
+    multipart part typed as no format but a .bin's: octet-stream, text/plain, none) its file
+    name's suffix, as `curl -F points=@scan.pcd` sends it, else a .bin. 415 when `format=` and
+    a media type that names another format disagree."""
+    typed = pointcloud.FORMAT_OF_MEDIA_TYPE.get(upload.media_type or "")
+    if requested is not None:
+        if typed not in (None, BIN, requested):
+            raise ClientError(415, f"format={requested}, but the points are sent as "
+                                   f"{upload.media_type} ({typed}): say one format")
+        return requested
+    if typed not in (None, BIN):
+        return typed
+    if upload.filename:
+        return pointcloud.format_of_path(upload.filename) or BIN
+    return BIN
+
+
+def read_points(upload: Upload, query: DetectQuery, transform: np.ndarray | None,
+                settings: Settings) -> CloudInput:
+    """The upload's points in the model's frame, (N, 4) float32, and how they were read.
+
+    A .bin goes through parse_points and keeps its NaN / Inf rows (the voxelizer drops and
+    counts them); the other formats are read by yolo3d.pointcloud, which drops them (counted
+    in info.points_dropped). 400 for a file that cannot be read, 413 for too many points, 415
+    for another format's file sent as a .bin (or a reader this server lacks), 422 for
+    point_dims with a format that names its own fields. Sync: runs in a worker thread."""
+    fmt = cloud_format(query.format, upload)
+    if fmt == BIN:
+        sniffed = pointcloud.sniff_format(upload.data)
+        if sniffed is not None:
+            raise ClientError(415, f"the points start as a .{sniffed} file does, but are sent as "
+                                   f"a KITTI .bin: send them as {pointcloud.MEDIA_TYPES[sniffed]} "
+                                   f"or with format={sniffed}")
+        points = parse_points(upload.data, query.point_dims, 1.0, settings.max_points)
+        scale, auto, notes = pointcloud.scale_reflectance(points, query.reflectance_scale)
+        info = CloudInfo(BIN, None, pointcloud.COLUMNS[:3], pointcloud.COLUMNS[3], scale, auto,
+                         len(points), 0, tuple(notes))
+    else:
+        if query.point_dims != pointcloud.KITTI_BIN_COLUMNS:
+            raise ClientError(422, f"point_dims: it is for the KITTI .bin layout; a .{fmt} "
+                                   "names its own fields")
+        try:
+            points, info = pointcloud.read_cloud(upload.data, fmt,
+                                                 reflectance_scale=query.reflectance_scale,
+                                                 max_points=settings.max_points)
+        except CloudTooLarge as e:
+            raise ClientError(413, str(e)) from None
+        except CloudFileError as e:
+            raise ClientError(400, str(e)) from None
+        except ImportError as e:  # the serve extra installs the readers; a bare install may not
+            raise ClientError(415, f"this server cannot read .{fmt} files: {e}") from None
+    return CloudInput(sensor_frame.apply_transform(points, transform), info, transform)
 
 
 def parse_points(body: bytes, point_dims: int, reflectance_scale: float,
                  max_points: int) -> np.ndarray:
-    """Raw little-endian float32 rows -> points (N, 4) float32 (x, y, z, reflectance 0..1)."""
-    row = FLOAT32_BYTES * point_dims
-    if len(body) % row:
-        raise ClientError(400, f"body of {len(body)} bytes is not a whole number of points: "
-                               f"{point_dims} float32 columns make {row} bytes per point "
-                               f"(point_dims={point_dims}; KITTI .bin files have 4)")
-    n = len(body) // row
+    """Raw little-endian float32 rows (a KITTI .bin) -> points (N, 4) float32 (x, y, z,
+    reflectance divided by reflectance_scale), NaN / Inf rows kept."""
+    try:
+        rows = pointcloud.bin_rows(body, point_dims)
+    except CloudFileError as e:
+        raise ClientError(400, str(e)) from None
+    n = len(rows)
     if n > max_points:
         raise ClientError(413, f"{n} points is over the limit of {max_points}")
-    points = np.frombuffer(body, dtype="<f4").reshape(n, point_dims)[:, :4].astype(np.float32)
+    points = rows[:, :4].astype(np.float32)
     if reflectance_scale != 1.0:
         points[:, 3] /= np.float32(reflectance_scale)
     return points

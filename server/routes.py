@@ -7,6 +7,7 @@ Each route takes the app's Service through `Depends(get_service)`.
 """
 from __future__ import annotations
 
+import asyncio
 import time
 from typing import Annotated
 
@@ -14,17 +15,20 @@ import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
+from yolo3d import pointcloud
 from yolo3d.model import geometry, kitti
 from yolo3d.server.pipeline import Pipeline, PipelineResult
-from yolo3d.server.request import DetectQuery, detect_options, parse_calib, parse_points, read_upload
-from yolo3d.server.schemas import (CameraBox, DetectResponse, Detection, ErrorResponse, ModelRef,
-                                   PointCounts, Timings)
+from yolo3d.server.request import (CloudInput, DetectQuery, detect_options, input_transform,
+                                   parse_calib, read_points, read_upload)
+from yolo3d.server.schemas import (CameraBox, DetectResponse, Detection, ErrorResponse, InputInfo,
+                                   ModelRef, PointCounts, Timings)
 from yolo3d.server.service import ClientError, ServiceDep, ready_pipeline, require_key
 
 ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 408, 413, 415, 422, 503)}
 # The body is read by hand (streamed, capped), so FastAPI cannot describe it: the schema says it.
+BINARY = {"schema": {"type": "string", "format": "binary"}}
 DETECT_BODY = {"requestBody": {"required": True, "content": {
-    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+    **{media: BINARY for media in pointcloud.MEDIA_TYPES.values()},
     "multipart/form-data": {"schema": {
         "type": "object", "required": ["points"], "additionalProperties": False,
         "properties": {"points": {"type": "string", "format": "binary"},
@@ -37,11 +41,13 @@ ops = APIRouter()
 @v1.post("/v1/detect", response_model=DetectResponse, response_model_by_alias=True,
          response_model_exclude_none=True, responses=ERRORS, openapi_extra=DETECT_BODY)
 async def detect(request: Request, query: Annotated[DetectQuery, Query()], service: ServiceDep):
-    """Detect objects in one point cloud (float32 rows of `point_dims` columns)."""
+    """Detect objects in one point cloud: a KITTI .bin (float32 rows of `point_dims` columns),
+    PCD, PLY, .npy or .npz, in the format its Content-Type (or `format`) names."""
     # Called here, not as a dependency: dependencies run before the query is validated, and a
     # bad query is a 422 whether or not the model is loaded.
     pipeline = ready_pipeline(service)
     options = detect_options(query, pipeline)
+    transform = input_transform(query, pipeline)
     settings, gate = service.settings, service.gate
     if not gate.enter():
         raise ClientError(503, f"server busy: {gate.capacity} requests are already "
@@ -49,11 +55,12 @@ async def detect(request: Request, query: Annotated[DetectQuery, Query()], servi
                           {"Retry-After": str(settings.retry_after_s)}, reason="overloaded")
     try:
         t0 = time.perf_counter()
-        body, calib_text = await read_upload(request, settings)
-        points = parse_points(body, query.point_dims, query.reflectance_scale, settings.max_points)
-        calib = parse_calib(calib_text) if calib_text is not None else None
+        upload = await read_upload(request, settings)
+        # A thread: an ascii PLY or PCD takes a while to parse, and the loop serves the probes.
+        cloud = await asyncio.to_thread(read_points, upload, query, transform, settings)
+        calib = parse_calib(upload.calib) if upload.calib is not None else None
         parse_ms = (time.perf_counter() - t0) * 1e3
-        result = await gate.run(pipeline.run, points, options, calib,
+        result = await gate.run(pipeline.run, cloud.points, options, calib,
                                 (query.image_width, query.image_height))
     finally:
         gate.leave()
@@ -62,7 +69,7 @@ async def detect(request: Request, query: Annotated[DetectQuery, Query()], servi
     service.metrics.stage_times(timings)
     # Serialised here, once: returning the model would have FastAPI validate and encode it
     # a second time (about a millisecond per answer); response_model still documents it.
-    answer = _response(result, pipeline, query.corners, timings)
+    answer = _response(result, pipeline, query.corners, timings, cloud, query.sensor_height)
     return Response(answer.model_dump_json(by_alias=True, exclude_none=True),
                     media_type="application/json")
 
@@ -102,9 +109,11 @@ async def metrics(service: ServiceDep) -> str:
 
 
 def _response(result: PipelineResult, pipeline: Pipeline, corners: bool,
-              timings: dict[str, float]) -> DetectResponse:
+              timings: dict[str, float], cloud: CloudInput,
+              sensor_height: float | None) -> DetectResponse:
     """The pipeline's result -> the answer: boxes (N, 7) as detections, their corners (N, 8, 3)
-    when asked for, their camera boxes when the result has labels, counts and timings."""
+    when asked for, their camera boxes when the result has labels, counts and timings, and how
+    the upload was read. The rows the reader dropped count as received and dropped."""
     det, vox, cfg = result.detections, result.voxels, pipeline.config
     names = [cfg.classes[c] for c in det.classes]
     box_corners = geometry.lidar_box_corners(det.boxes) if corners and len(det) else None
@@ -116,14 +125,22 @@ def _response(result: PipelineResult, pipeline: Pipeline, corners: bool,
             cls=name, score=min(1.0, max(0.0, float(det.scores[i]))), x=x, y=y, z=z, l=l, w=w, h=h,
             yaw=yaw, corners=box_corners[i].tolist() if box_corners is not None else None,
             camera=camera[i] if camera else None))
+    info, dropped = cloud.info, cloud.info.points_dropped
     return DetectResponse(
         detections=detections,
-        points=PointCounts(received=vox.points_received, kept=vox.points_kept,
-                           dropped_invalid=vox.points_nonfinite),
+        points=PointCounts(received=vox.points_received + dropped, kept=vox.points_kept,
+                           dropped_invalid=vox.points_nonfinite + dropped),
         voxels=len(vox.coords),
         timings_ms=Timings.model_validate({k: round(v, 3) for k, v in timings.items()}),
         model=ModelRef(name=pipeline.bundle.name, preset=cfg.preset, hash=pipeline.bundle.hash,
                        runtime=pipeline.runtime),
+        input=InputInfo(format=info.format, encoding=info.encoding, fields=list(info.fields),
+                        reflectance_field=info.reflectance_field,
+                        reflectance_scale=info.reflectance_scale,
+                        reflectance_scale_auto=info.reflectance_scale_auto,
+                        points_dropped=dropped, sensor_height=sensor_height,
+                        transform=cloud.transform.tolist() if cloud.transform is not None else None,
+                        warnings=list(info.warnings)),
     )
 
 

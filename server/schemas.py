@@ -68,6 +68,31 @@ class ModelRef(BaseModel):
     runtime: str = Field(description="execution provider and precision, e.g. CPUExecutionProvider fp32")
 
 
+class InputInfo(BaseModel):
+    """How the points were read and put into the model's frame."""
+
+    format: str = Field(description="the file format read: bin, pcd, ply, npy or npz")
+    encoding: str | None = Field(
+        default=None, description="PCD: ascii, binary or binary_compressed; PLY: ascii, "
+                                  "binary_little_endian or binary_big_endian")
+    fields: list[str] = Field(description="the fields (or columns) read as x, y, z")
+    reflectance_field: str | None = Field(
+        default=None, description="the field read as reflectance; absent: none was found and "
+                                  "every reflectance is 0")
+    reflectance_scale: float = Field(description="what the reflectance was divided by")
+    reflectance_scale_auto: bool = Field(description="whether 'auto' chose reflectance_scale")
+    points_dropped: int = Field(
+        description="rows with NaN or Inf dropped while reading the file (padding of an "
+                    "organised cloud); counted in points.received and points.dropped_invalid")
+    sensor_height: float | None = Field(default=None, description="as given, metres")
+    transform: list[list[float]] | None = Field(
+        default=None, description="the 4x4 applied to x, y, z (sensor -> the model's frame, "
+                                  "from sensor_height or extrinsic); absent: none. The "
+                                  "detections are in the frame it leads to")
+    warnings: list[str] = Field(default_factory=list,
+                                description="what the caller should know, e.g. no reflectance")
+
+
 class DetectResponse(BaseModel):
     model_config = ConfigDict(populate_by_name=True)
 
@@ -76,6 +101,7 @@ class DetectResponse(BaseModel):
     voxels: int
     timings_ms: Timings
     model: ModelRef
+    input: InputInfo | None = Field(default=None, description="how the upload was read")
 
 
 class ErrorResponse(BaseModel):

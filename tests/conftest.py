@@ -54,6 +54,17 @@ def kitti_real_root() -> Path:
 
 
 @pytest.fixture(scope="session")
+def frame_clouds(kitti_root, tmp_path_factory) -> dict[str, Path]:
+    """Sample frame 000001 written in every format of tests/clouds.py (PCD ascii, binary,
+    binary_compressed; PLY ascii, binary; .npy; .npz), intensity on 0..255: {kind: path}.
+    Written once for the reader's, the service's, the SDK's and the CLI's tests."""
+    from tests.clouds import kitti_points, write_all
+
+    points = kitti_points(kitti_root / "training" / "velodyne" / "000001.bin")
+    return write_all(points, tmp_path_factory.mktemp("clouds"), "000001")
+
+
+@pytest.fixture(scope="session")
 def server_url() -> str:
     """Base URL of one real `yolo3d serve` (the shipped bundle, CPU EP) for the whole session."""
     from tests.serving import serve

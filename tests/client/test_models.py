@@ -7,7 +7,8 @@ import pytest
 
 from yolo3d.client import models
 
-MODELS = ("DetectResponse", "Detection", "CameraBox", "PointCounts", "Timings", "ModelRef")
+MODELS = ("DetectResponse", "Detection", "CameraBox", "PointCounts", "Timings", "ModelRef",
+          "InputInfo")
 
 
 def _signature(prop: dict) -> str:

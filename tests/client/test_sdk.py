@@ -313,6 +313,34 @@ def test_a_calib_turns_the_upload_into_multipart(kitti_root):
         assert b'name="calib"' in seen.body and text.encode() in seen.body
 
 
+def test_a_file_goes_out_as_it_is_with_its_formats_media_type(tmp_path):
+    """The SDK reads no file: a .pcd's bytes go out as they are on disk, typed
+    application/x-pcd (a typed part with a calib), and the sensor options as query values."""
+    pcd = tmp_path / "frame.pcd"
+    pcd.write_bytes(b"VERSION 0.7\n(not parsed by the client)")
+    odd = tmp_path / "frame.xyz"
+    odd.write_bytes(b"\0" * 16)
+    e = np.eye(4)
+    e[:3, 3] = (0.5, 0.0, 0.1)
+    with stand_in(Answer(), Answer(), Answer(), Answer()) as (url, script):
+        with Yolo3DClient(url) as client:
+            client.detect(pcd, sensor_height=2.0, reflectance_scale="auto")
+            client.detect(pcd, calib="P0: 1\n", extrinsic=e)
+            client.detect(odd)
+            client.detect(b"\1" * 8, input_format="ply")
+    raw, multipart, unknown, typed_bytes = script.seen
+    assert raw.headers["content-type"] == "application/x-pcd" and raw.body == pcd.read_bytes()
+    assert {k: v[0] for k, v in raw.query.items()} == {"sensor_height": "2.0",
+                                                       "reflectance_scale": "auto"}
+    assert b"Content-Type: application/x-pcd" in multipart.body
+    assert b'filename="frame.pcd"' in multipart.body
+    assert np.array_equal(np.array(multipart.query["extrinsic"][0].split(","), float).reshape(4, 4),
+                          e)
+    assert unknown.headers["content-type"] == "application/octet-stream"  # as before
+    assert typed_bytes.headers["content-type"] == "application/x-ply"
+    assert typed_bytes.query == {"format": ["ply"]} and "format" not in raw.query
+
+
 def test_local_validation_sends_nothing(tmp_path):
     with stand_in(Answer()) as (url, script):
         with Yolo3DClient(url) as client:

@@ -455,8 +455,9 @@ def test_health_ready_docs_openapi(client):
     assert docs.status_code == 200 and "swagger" in docs.text.lower()
     schema = _ok(client.get("/openapi.json"))
     detect = schema["paths"]["/v1/detect"]["post"]
-    assert set(detect["requestBody"]["content"]) == {"application/octet-stream",
-                                                     "multipart/form-data"}
+    assert set(detect["requestBody"]["content"]) == {
+        "application/octet-stream", "application/x-pcd", "application/x-ply", "application/x-npy",
+        "application/x-npz", "multipart/form-data"}
     params = {p["name"] for p in detect["parameters"]}
     assert {"score_threshold", "nms_iou", "classes", "max_detections", "point_dims",
             "reflectance_scale", "corners"} <= params
