@@ -152,5 +152,10 @@ def decode_candidates(head: np.ndarray, anchors: np.ndarray, config: Config,
     x = _per_anchor(head, config).reshape(-1, config.anchor_channels)
     objectness, probs = _confidences(x, config)
     keep = np.flatnonzero(objectness * probs.max(axis=1) >= score_threshold)
-    boxes = _boxes(x[keep], anchors.reshape(-1, 7)[keep], config)
+    with np.errstate(over="ignore", invalid="ignore"):
+        boxes = _boxes(x[keep], anchors.reshape(-1, 7)[keep], config)
+    # A head driven out of range (a cloud whose reflectance is far outside 0..1) can decode
+    # to NaN or to a size past float32: that is no box, not a null in the answer.
+    finite = np.isfinite(boxes.astype(np.float32)).all(axis=1)
+    boxes, keep = boxes[finite], keep[finite]
     return boxes, objectness[keep], probs[keep]

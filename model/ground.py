@@ -65,12 +65,14 @@ def fit_ground(points: np.ndarray, config: Config) -> Plane:
              + np.minimum(((x - x0) * (1 / cell)).astype(np.int64), cols - 1))
     lowest = np.full(rows * cols, np.inf, dtype=np.float32)
     np.minimum.at(lowest, index, z)
-    # The lowest point's own x, y: the cell centre would tilt the plane at the cloud's edge.
-    at = np.full(rows * cols, -1, dtype=np.int64)
-    is_lowest = np.flatnonzero(z == lowest[index])
-    at[index[is_lowest]] = is_lowest
-    at = at[at >= 0]
-    cand = np.column_stack([x[at], y[at], z[at]]).astype(np.float64)
+    # The lowest point's own x, y (the cell centre would tilt the plane at the cloud's edge);
+    # where several share the lowest z, their mean, so that the input's order never matters
+    # (float32 values summed in float64 are exact here).
+    tied = np.flatnonzero(z == lowest[index])
+    cells, count = np.unique(index[tied], return_counts=True)
+    sums = np.zeros((len(cells), 2))
+    np.add.at(sums, np.searchsorted(cells, index[tied]), np.column_stack([x[tied], y[tied]]))
+    cand = np.column_stack([sums / count[:, None], lowest[cells]]).astype(np.float64)
     if len(cand) < config.ground_min_cells:
         return flat
     design = np.column_stack([cand[:, 0], cand[:, 1], np.ones(len(cand))])
@@ -115,9 +117,10 @@ def level_boxes(boxes: np.ndarray, plane: Plane, config: Config) -> np.ndarray:
 
 
 def restore_boxes(boxes: np.ndarray, plane: Plane, config: Config) -> np.ndarray:
-    """The inverse of level_boxes: levelled LiDAR boxes (M, 7) -> boxes on the real road."""
+    """The inverse of level_boxes: levelled LiDAR boxes (M, 7) -> boxes on the real road, in
+    their own float type."""
     if not config.level_ground:
         return boxes
-    out = np.array(boxes, dtype=np.float32).reshape(-1, 7)
+    out = np.array(boxes, dtype=np.result_type(boxes, np.float32)).reshape(-1, 7)
     out[:, 2] += plane.height(out[:, 0], out[:, 1]) + config.sensor_height
     return out

@@ -77,6 +77,21 @@ def test_decode_candidates_equals_decode_head_above_the_threshold():
         np.testing.assert_allclose(p, probs.reshape(-1, len(cfg.classes))[want], rtol=1e-6)
 
 
+def test_a_head_out_of_range_decodes_no_infinite_box():
+    """Sizes are exp(t): a head gone far out of range (a cloud with reflectance 1e30) would
+    decode to infinite boxes, which the answer would carry as null. They are dropped."""
+    cfg = get_config("fast")
+    anchors = coding.make_anchors(cfg)
+    head = np.zeros((cfg.head_channels, *cfg.output_grid), dtype=np.float32)
+    per = head.reshape(cfg.num_anchors_per_cell, cfg.anchor_channels, *cfg.output_grid)
+    per[:, 7] = 5.0  # every predictor confident
+    per[0, 3, 0, :] = 500.0  # t_w of the first anchor along row 0: past float32
+    per[1, 4, 1, :] = np.nan  # t_l of the second along row 1
+    boxes, obj, probs = coding.decode_candidates(head, anchors, cfg, 0.1)
+    assert np.isfinite(boxes.astype(np.float32)).all() and len(boxes) == len(obj) == len(probs)
+    assert len(boxes) == per[:, 7].size - 2 * cfg.output_grid[1]
+
+
 # ---- direction bins ----------------------------------------------------------------------
 
 

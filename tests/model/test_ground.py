@@ -88,6 +88,15 @@ def test_too_little_ground_keeps_the_flat_road(kind):
     assert fit_ground(points, LEVEL) == flat_ground(LEVEL)
 
 
+def test_the_plane_is_the_same_for_any_order_of_the_points(kitti_root):
+    points = kitti.read_velodyne(kitti.FramePaths(kitti_root, SAMPLE_IDS[1]).velodyne)
+    # Ties for a cell's lowest point are common (millimetre coordinates): all of them count.
+    order = np.random.default_rng(0).permutation(len(points))
+    assert fit_ground(points[order], LEVEL) == fit_ground(points, LEVEL)
+    np.testing.assert_array_equal(level_points(points[order], LEVEL)[0],
+                                  level_points(points, LEVEL)[0][order])
+
+
 def test_non_finite_points_do_not_move_the_plane(kitti_root):
     points = kitti.read_velodyne(kitti.FramePaths(kitti_root, SAMPLE_IDS[0]).velodyne)
     spoilt = points.copy()
@@ -105,47 +114,55 @@ def test_a_steep_plane_is_capped_at_the_max_slope():
     assert plane.a == pytest.approx(LEVEL.ground_max_slope)
 
 
+def shipped_bundle(folder, level_ground: bool):
+    """A copy of the shipped bundle whose config levels the ground or does not (the weights
+    are the same; the graphs' metadata and hashes follow the new config)."""
+    import onnx
+
+    from yolo3d.model.manifest import sha256
+
+    shutil.copytree(REPO / "server" / "bundles" / "default", folder)
+    manifest = json.loads((folder / "model.json").read_text())
+    manifest["config"]["level_ground"] = level_ground
+    for graph in manifest["graphs"]["fp32"].values():  # each graph carries the config too
+        model = onnx.load(str(folder / graph["file"]))
+        for prop in model.metadata_props:
+            if prop.key == "yolo3d.config":
+                prop.value = json.dumps(manifest["config"])
+        onnx.save(model, str(folder / graph["file"]))
+        graph["sha256"] = sha256(folder / graph["file"])
+    (folder / "model.json").write_text(json.dumps(manifest))
+    return folder
+
+
 @pytest.mark.parametrize("dz", [0.1, 0.15, -0.1])
 def test_the_served_pipeline_follows_a_raised_sensor(tmp_path, kitti_root, dz):
     """A bundle that levels the ground: the same cloud raised by dz (a sensor mounted that
     much lower) gives the same boxes raised by dz, as the network sees the same levelled
     points; without levelling the boxes do not follow."""
-    import onnx
-
-    from yolo3d.model.manifest import sha256
     from yolo3d.server.pipeline import Pipeline
 
-    bundle = tmp_path / "bundle"
-    shutil.copytree(REPO / "server" / "bundles" / "default", bundle)
-    manifest = json.loads((bundle / "model.json").read_text())
-    manifest["config"]["level_ground"] = True
-    for graph in manifest["graphs"]["fp32"].values():  # each graph carries the config too
-        model = onnx.load(str(bundle / graph["file"]))
-        for prop in model.metadata_props:
-            if prop.key == "yolo3d.config":
-                prop.value = json.dumps(manifest["config"])
-        onnx.save(model, str(bundle / graph["file"]))
-        graph["sha256"] = sha256(bundle / graph["file"])
-    (bundle / "model.json").write_text(json.dumps(manifest))
     points = kitti.read_velodyne(kitti.FramePaths(kitti_root, SAMPLE_IDS[1]).velodyne)
     raised = points.copy()
     raised[:, 2] += dz
-    levelling = Pipeline(bundle, provider="cpu", precision="fp32")
-    assert levelling.config.level_ground
+    levelling = Pipeline(shipped_bundle(tmp_path / "level", True), provider="cpu",
+                         precision="fp32")
+    plain = Pipeline(shipped_bundle(tmp_path / "plain", False), provider="cpu", precision="fp32")
+    assert levelling.config.level_ground and not plain.config.level_ground
     # Not bit for bit: the plane moves by a millimetre or two where dz changes which ground
     # candidates fit it, and then every levelled z changes its last bits, and with them which
     # points a full voxel samples; the boxes move by a centimetre, a score by up to 0.06.
     assert follows(levelling, points, raised, dz)
-    assert not follows(Pipeline(provider="cpu", precision="fp32"), points, raised, dz)
+    assert not follows(plain, points, raised, dz)
 
 
 def follows(pipeline, points: np.ndarray, raised: np.ndarray, dz: float) -> bool:
-    """Each box found in `points` at score > 0.4 is found in `raised` (threshold 0.3) at the
+    """Each box found in `points` at score > 0.3 is found in `raised` (threshold 0.2) at the
     same place, size, heading and score, dz higher."""
-    a = pipeline.detect(points, score_threshold=0.3).detections
-    b = pipeline.detect(raised, score_threshold=0.3).detections
-    assert (a.scores > 0.4).sum() >= 2
-    for box, score in zip(a.boxes[a.scores > 0.4], a.scores[a.scores > 0.4]):
+    a = pipeline.detect(points, score_threshold=0.2).detections
+    b = pipeline.detect(raised, score_threshold=0.2).detections
+    assert (a.scores > 0.3).sum() >= 2
+    for box, score in zip(a.boxes[a.scores > 0.3], a.scores[a.scores > 0.3]):
         near = np.argmin(np.hypot(*(b.boxes[:, :2] - box[:2]).T))
         moved = b.boxes[near] - box
         if not (np.abs(np.delete(moved, 2)).max() < 0.05 and abs(moved[2] - dz) < 0.03
