@@ -17,7 +17,6 @@ install (and `yolo3d --help`) does without them.
 """
 from __future__ import annotations
 
-import importlib
 import io
 import math
 import os
@@ -243,8 +242,12 @@ def _check_count(n: int, max_points: int | None) -> None:
 def _library(fmt: str):
     """The library that reads `fmt`, imported now; ImportError saying how to install it."""
     name = READERS[fmt]
-    try:
-        return importlib.import_module(name)
+    try:  # spelt out, not import_module(name): the server imports no code a name picks
+        if fmt == PCD:
+            import pypcd4
+            return pypcd4
+        import plyfile
+        return plyfile
     except ImportError as e:
         raise ImportError(f"reading .{fmt} files needs {name} ({e}): pip install '{EXTRA}'",
                           name=name) from None

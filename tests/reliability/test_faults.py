@@ -502,7 +502,8 @@ def _dotted(node: ast.AST) -> str:
 
 def _unsafe(source: str, name: str) -> list[str]:
     """Deserialisers and dynamic code in `source`: imports of pickle-like modules, calls of
-    np.load / eval / exec / __import__ ..., and any allow_pickle keyword that is not False."""
+    np.load (unless it says allow_pickle=False: then it reads plain arrays only) / eval /
+    exec / __import__ ..., and any allow_pickle keyword that is not False."""
     found = []
     for node in ast.walk(ast.parse(source, name)):
         if isinstance(node, ast.Import):
@@ -512,7 +513,10 @@ def _unsafe(source: str, name: str) -> list[str]:
                 node.module.split(".")[0] in UNSAFE_MODULES:
             found.append(f"{name}:{node.lineno} from {node.module} import")
         elif isinstance(node, ast.Call):
-            if _dotted(node.func) in UNSAFE_CALLS:
+            no_pickle = any(kw.arg == "allow_pickle" and isinstance(kw.value, ast.Constant)
+                            and kw.value.value is False for kw in node.keywords)
+            if _dotted(node.func) in UNSAFE_CALLS and not (
+                    no_pickle and _dotted(node.func) in ("np.load", "numpy.load")):
                 found.append(f"{name}:{node.lineno} {_dotted(node.func)}()")
             for kw in node.keywords:
                 if kw.arg == "allow_pickle" and not (isinstance(kw.value, ast.Constant)
@@ -527,7 +531,9 @@ def test_the_scan_finds_what_it_looks_for():
     found = _unsafe(bad, "bad.py")
     assert [f.split(" ", 1)[1] for f in found] == [
         "import pickle", "from joblib import", "np.load()", "allow_pickle", "eval()"], found
-    assert _unsafe("import json\nnp.frombuffer(b, dtype='<f4')\n", "ok.py") == []
+    assert _unsafe("import json\nnp.frombuffer(b, dtype='<f4')\nnp.load(f, allow_pickle=False)\n",
+                   "ok.py") == []
+    assert len(_unsafe("np.load(f, allow_pickle=flag)\n", "bad.py")) == 2
 
 
 def test_nothing_the_server_imports_can_deserialise_objects():
