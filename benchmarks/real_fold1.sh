@@ -6,7 +6,7 @@ set -euxo pipefail
 cd "$(dirname "$0")/.."
 Y=".venv/bin/yolo3d"
 REAL=../shared/kitti_real
-INIT=checkpoints/default_fast/last.pt
+INIT=checkpoints/synthetic_fast/last.pt
 $Y split --data $REAL --folds 5 --seed 0 --out runs/folds
 F=runs/folds/fold1
 [ -d runs/synth300 ] || $Y synth --out runs/synth300 --frames 300 --seed 100 --val-fraction 0.1

@@ -24,7 +24,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 YOLO3D = [sys.executable, "-m", "yolo3d.cli"]
-SHIPPED = ROOT / "checkpoints" / "default_fast" / "last.pt"
+START = ROOT / "checkpoints" / "synthetic_fast" / "last.pt"  # the synthetic-only model
 
 # Cumulative: each row adds one lever to the row above it (config layers as JSON).
 RECIPES: dict[str, dict] = {
@@ -51,14 +51,14 @@ def run(args: list, log: Path) -> None:
 def fold_model(name: str, recipe: dict, fold: Path, out: Path, opts) -> Path:
     """Train one fold (or resume it); returns the checkpoint to predict with."""
     if recipe.get("train", True) is False:
-        return SHIPPED
+        return START
     out.mkdir(parents=True, exist_ok=True)
     log = out / "log.txt"
     args = [*YOLO3D, "train", "--data", opts.data, "--train-split", fold / "train.txt",
             "--val-split", fold / "val.txt", "--epochs", opts.epochs, "--val-every", 1000,
             "--seed", opts.seed, "--out", out, "--quiet"]
     if recipe.get("init", True):
-        args += ["--init", SHIPPED]
+        args += ["--init", START]
     if recipe.get("database"):
         database = fold / "gt_database.npz"
         if not database.exists():

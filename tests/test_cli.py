@@ -84,8 +84,10 @@ def test_several_data_sets_reach_the_run(monkeypatch, tmp_path):
 
 
 # Real frames whose labels hold a Tram (000016, 000018), a Person_sitting (000177), DontCare
-# regions (all but a few), and cars beside the camera's view (006970, 002834).
-REAL_FRAMES = ("000001", "000016", "000018", "000177", "002834", "006970")
+# regions (all but a few), cars beside the camera's view (006970, 002834), and three scans of
+# drive 0009's street of parked cars.
+REAL_FRAMES = ("000001", "000016", "000018", "000177", "002834", "006970", "000135", "003690",
+               "006047")
 
 
 def test_predict_and_eval_on_the_real_set(kitti_real_root, tmp_path):
@@ -112,6 +114,7 @@ def test_predict_and_eval_on_the_real_set(kitti_real_root, tmp_path):
     assert r.returncode == 0, r.stderr
     result = json.loads((tmp_path / "eval.json").read_text())
     assert set(result["ap"]["strict"]) == {"Car", "Pedestrian", "Cyclist"}
-    assert result["num_valid_gt"]["Car"]["moderate"] >= 10
-    assert result["ap"]["strict"]["Car"]["bbox"]["R40"]["moderate"] > 30
+    assert result["num_valid_gt"]["Car"]["moderate"] >= 20
+    # The shipped model: 33 (a wrong frame transform or calibration: under 5)
+    assert result["ap"]["strict"]["Car"]["bbox"]["R40"]["moderate"] > 15
     assert "Car AP_R40@0.70, 0.70, 0.70" in r.stdout

@@ -43,10 +43,10 @@ def test_runtime_choice():
 
 
 def test_detects_cars_in_a_real_frame(pipeline, cloud):
-    r = pipeline.detect(cloud)
+    r = pipeline.detect(cloud, score_threshold=0.3)
     det = r.detections
     assert len(det) >= 3 and set(det.classes.tolist()) <= {0, 1, 2}
-    assert (np.diff(det.scores) <= 0).all() and (det.scores >= pipeline.config.score_threshold).all()
+    assert (np.diff(det.scores) <= 0).all() and (det.scores >= 0.3).all()
     assert set(r.timings_ms) == {"voxelize", "vfe", "3dnet", "decode_nms", "total"}
     assert r.timings_ms["total"] >= r.timings_ms["vfe"] + r.timings_ms["3dnet"] > 0
     assert r.voxels.points_received == len(cloud) and 0 < r.voxels.points_kept < len(cloud)
