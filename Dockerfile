@@ -70,7 +70,7 @@ ENV PYTHONUNBUFFERED=1 \
     YOLO3D_PORT=8000
 LABEL org.opencontainers.image.title="yolo3d (gpu)" \
       org.opencontainers.image.description="3D YOLO LiDAR detector service, onnxruntime-gpu (CUDA 13, cuDNN 9)" \
-      org.opencontainers.image.licenses="MIT"
+      org.opencontainers.image.licenses="MIT AND CC-BY-NC-SA-3.0"
 USER 10001:10001
 WORKDIR /home/yolo3d
 EXPOSE 8000
@@ -94,7 +94,7 @@ ENV PYTHONUNBUFFERED=1 \
     YOLO3D_PORT=8000
 LABEL org.opencontainers.image.title="yolo3d" \
       org.opencontainers.image.description="3D YOLO LiDAR detector service, onnxruntime-openvino on CPU" \
-      org.opencontainers.image.licenses="MIT"
+      org.opencontainers.image.licenses="MIT AND CC-BY-NC-SA-3.0"
 USER 10001:10001
 WORKDIR /home/yolo3d
 EXPOSE 8000

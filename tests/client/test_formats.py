@@ -4,7 +4,6 @@ detections of its .bin, by path, bytes and in batches, and through the CLI in a 
 own; the sensor options reach the server; a bad file is one line and exit status 2."""
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import math
@@ -14,10 +13,10 @@ import sys
 import numpy as np
 import pytest
 
+from tests.client.test_detect_command import _detect
 from tests.clouds import KINDS, kitti_points, on_255, write_cloud, write_pcd
 from tests.conftest import REPO
 from yolo3d.client import AsyncYolo3DClient, DetectResponse, Yolo3DClient, Yolo3DHTTPError
-from yolo3d.client.command import add_parser
 
 LOW = 0.05
 
@@ -158,16 +157,6 @@ def test_what_cannot_be_sent_is_refused_before_sending(client, files, tmp_path):
 def _yolo3d_detect(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "yolo3d.cli", "detect", *argv], cwd=REPO,
                           capture_output=True, text=True, timeout=300)
-
-
-def _detect(capsys, *argv: str) -> tuple[int, str, str]:
-    """`detect ARGV` in this process, as the CLI parses it -> (status, stdout, stderr)."""
-    parser = argparse.ArgumentParser(prog="yolo3d")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["detect", *argv])
-    status = args.func(args)
-    out, err = capsys.readouterr()
-    return status, out, err
 
 
 def test_the_command_reads_every_format_by_its_suffix(server_url, files, bin_path, from_bin):

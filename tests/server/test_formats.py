@@ -13,6 +13,7 @@ import pytest
 
 from tests.clouds import (KINDS, bad_files, kitti_points, npy_bytes, on_255, write_cloud,
                           write_pcd)
+from tests.server.test_app import _ok, _refused
 from yolo3d import pointcloud, sensor_frame
 from yolo3d.server.pipeline import Pipeline
 
@@ -50,19 +51,6 @@ def from_bin(client, frame) -> dict:
     """The answer for the frame's .bin, which every other format must give."""
     return _ok(client.post("/v1/detect", params={"score_threshold": LOW}, content=frame.tobytes(),
                            headers=OCTET))
-
-
-def _ok(r: httpx.Response) -> dict:
-    assert r.status_code == 200, (r.status_code, r.text)
-    return r.json()
-
-
-def _refused(r: httpx.Response, status: int, *words: str) -> str:
-    assert r.status_code == status, (r.status_code, r.text)
-    detail = r.json()["detail"]
-    for w in words:
-        assert w in detail, (w, detail)
-    return detail
 
 
 def _media(kind: str) -> dict:
