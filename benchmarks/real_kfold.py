@@ -6,7 +6,10 @@ real frame is then predicted by a model that never saw its drive, so the folds' 
 also pool into one out-of-fold evaluation over all frames, which is far steadier than any one
 fold's handful of pedestrians. Prints, per recipe, the pooled AP and the folds' mean and spread.
 
+    yolo3d split --data ../shared/kitti_real --folds 3 --seed 0 --out runs/folds3
     python benchmarks/real_kfold.py --recipes finetune database --out runs/kfold
+
+(the split is seeded: benchmarks/results/real_folds3 holds the lists it wrote for the model card)
 
 Resumable: a fold whose predictions exist is skipped, a training run with a last.pt resumes.
 Set OMP_NUM_THREADS=1 to run two of these side by side on two cores.
