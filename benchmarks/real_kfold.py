@@ -51,7 +51,7 @@ def run(args: list, log: Path) -> None:
                        stderr=subprocess.STDOUT, cwd=ROOT)
 
 
-def fold_model(name: str, recipe: dict, fold: Path, out: Path, opts) -> Path:
+def fold_model(recipe: dict, fold: Path, out: Path, opts) -> Path:
     """Train one fold (or resume it); returns the checkpoint to predict with."""
     if recipe.get("train", True) is False:
         return START
@@ -94,7 +94,7 @@ def recipe_row(name: str, opts) -> dict | None:
         if (work / "done").exists() or (opts.train_only and fold.name not in opts.train_only):
             continue
         work.mkdir(parents=True, exist_ok=True)
-        checkpoint = fold_model(name, recipe, fold, work, opts)
+        checkpoint = fold_model(recipe, fold, work, opts)
         shutil.rmtree(work / "val", ignore_errors=True)
         run([*YOLO3D, "predict", "--checkpoint", checkpoint, "--data", opts.data,
              "--split", fold / "val.txt", "--out", work / "val", "--device", "cpu"],

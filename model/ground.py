@@ -11,7 +11,7 @@ Training, `yolo3d predict` and the server call the same two functions, so they c
 The fit: the lowest point of each `ground_cell` x `ground_cell` BEV cell is a ground candidate
 (a cell under a car or a wall still has road at its foot, and the few that do not are outliers);
 a least-squares plane through them is refitted on the candidates near it, a few times, in a
-band that narrows to `ground_inlier`, starting from a level road at the candidates' median. Slopes are capped at
+band that narrows to `ground_inlier`, starting from the flat road. Slopes are capped at
 `ground_max_slope`; with fewer than `ground_min_cells` candidates the flat road is kept.
 """
 from __future__ import annotations
@@ -87,9 +87,10 @@ def fit_ground(points: np.ndarray, config: Config) -> Plane:
         coef = np.linalg.lstsq(design[inlier], cand[inlier, 2], rcond=None)[0]
     a, b = np.clip(coef[:2], -config.ground_max_slope, config.ground_max_slope)
     if (a, b) != tuple(coef[:2]):  # capped: the offset refitted under the capped slopes
-        inlier = np.abs(design @ np.array([a, b, 0.0]) + coef[2] - cand[:, 2]) < config.ground_inlier
-        coef[2] = np.mean(cand[inlier, 2] - a * cand[inlier, 0] - b * cand[inlier, 1]) \
-            if inlier.any() else coef[2]
+        offset = cand[:, 2] - a * cand[:, 0] - b * cand[:, 1]
+        inlier = np.abs(offset - coef[2]) < config.ground_inlier
+        if inlier.any():
+            coef[2] = offset[inlier].mean()
     return Plane(float(a), float(b), float(coef[2]))
 
 
