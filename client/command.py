@@ -1,17 +1,27 @@
-"""`yolo3d detect FILE [FILE ...] --url URL`: point clouds to a running yolo3d server.
+"""`yolo3d detect INPUT ... (--url URL | --model BUNDLE)`: point clouds and recorded drives
+through the detector, the answers where people look at them.
 
-FILE is a KITTI .bin, a .pcd, .ply, .npy or .npz (the suffix says which; --input-format
-overrides it). Each file is sent as it is, with its format's media type, and the server reads
-it (client/payload.py says why); --show reads it here too, with the same reader
-(yolo3d.pointcloud), to draw it.
+INPUT is a point cloud file (a KITTI .bin, a .pcd, .ply, .npy or .npz: the suffix says which;
+--input-format overrides it), a folder of them (taken in name order), or one ROS 2 recording
+(a .mcap or .db3 bag, or a bag's folder) whose `sensor_msgs/PointCloud2` messages of --topic
+are taken in order, each keeping its timestamp and frame id (yolo3d.recording reads them).
+
+Every frame goes to the detector as a cloud file's bytes, read on the other side by the server's
+reader (client/payload.py says why): a server (--url, remote: requests stream out with up to
+--concurrency in flight, answers come back in order) or the bundle in this process (--model,
+local: client/local.py runs the server's own steps, no server needed). Both give the same
+answer.
+
+Answers go to stdout, one frame at a time (a table, one JSON document, JSON lines, or KITTI
+result lines / files), and on request to --show's bird's-eye pictures, --out's MCAP (Foxglove:
+the clouds and the boxes as SceneUpdates, on the messages' clocks and frames) and --rerun's
+recording (yolo3d.scene_log writes both). Progress and "wrote ..." lines go to stderr, so
+`yolo3d detect ... --format json > out.json` stays parseable.
 
 The yolo3d CLI registers it with `add_parser(subparsers)`; `run(args)` does the work and returns
 the exit status: 0 done, 2 the user's mistake (a missing file, a request the server refuses with
 a 4xx, a server that cannot be reached), 1 the server failed (5xx, an answer not in the wire
 format). Either failure is one line on stderr, `yolo3d detect: error: ...`, never a traceback.
-
-Output goes to stdout (table, JSON or KITTI result lines); progress and "wrote ..." lines go to
-stderr, so `yolo3d detect ... --format json > out.json` stays parseable.
 
 The SDK (httpx, pydantic) is imported when the command runs, not when it is registered: the
 `yolo3d` CLI builds every subcommand's parser, and a base install has neither package.
@@ -23,18 +33,21 @@ import importlib
 import json
 import os
 import sys
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from yolo3d import drawing, pointcloud, sensor_frame
+from yolo3d import drawing, pointcloud, recording, sensor_frame
 
 if TYPE_CHECKING:
-    from yolo3d.client.sdk import Yolo3DClient
+    from yolo3d.client.local import LocalDetector
     from yolo3d.client.models import Detection, DetectResponse, InputInfo
+    from yolo3d.client.sdk import Yolo3DClient
 
-FORMATS = ("table", "json", "kitti")
+FORMATS = ("table", "json", "jsonl", "kitti")
 CLASS_COLOURS = {"Car": "#e6194b", "Pedestrian": "#4363d8", "Cyclist": "#f58231"}
 OTHER_COLOUR = "#911eb4"
 
@@ -46,22 +59,44 @@ class CommandError(Exception):
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register `detect` on the yolo3d CLI's subparsers; the parser runs `run` (args.func)."""
     p = subparsers.add_parser(
-        "detect", help="send point clouds to a running yolo3d server and print the detections",
-        description="Send point clouds (KITTI .bin, .pcd, .ply, .npy, .npz) to a yolo3d server "
-                    "(`yolo3d serve`) and print the detected 3D boxes as a table, JSON or KITTI "
-                    "result lines.")
-    p.add_argument("files", nargs="+", metavar="FILE",
+        "detect", help="detect objects in point clouds and recorded drives (on a yolo3d server, "
+                       "or here with --model)",
+        description="Run point clouds (KITTI .bin, .pcd, .ply, .npy, .npz; folders of them) or a "
+                    "ROS 2 recording (.mcap, .db3) through a yolo3d server (`yolo3d serve`, "
+                    "--url) or a bundle here (--model), and print the detected 3D boxes as a "
+                    "table, JSON, JSON lines or KITTI result lines; --out writes an MCAP for "
+                    "Foxglove, --rerun a Rerun recording, --show pictures.")
+    p.add_argument("files", nargs="+", metavar="INPUT",
                    help="point cloud files: .bin (KITTI float32 rows), .pcd, .ply, .npy or .npz, "
-                        "by suffix (any other suffix is read as a .bin)")
+                        "by suffix (any other suffix is read as a .bin); folders of them; or one "
+                        "ROS 2 bag (.mcap, .db3, or the bag's folder)")
+    p.add_argument("--topic", default=None,
+                   help="the bag's sensor_msgs/PointCloud2 topic (default: its only one)")
     p.add_argument("--input-format", choices=pointcloud.FORMATS, default=None,
-                   help="read every FILE as this format, whatever its suffix")
+                   help="read every file as this format, whatever its suffix")
     p.add_argument("--url", default=None,
                    help="the server, e.g. http://localhost:8000 (default: $YOLO3D_URL)")
+    p.add_argument("--model", default=None, metavar="BUNDLE",
+                   help="detect here, without a server: this bundle folder (`yolo3d export` "
+                        "writes them; server/bundles/default is the shipped one); needs "
+                        "yolo3d[serve]")
+    # server.pipeline.PROVIDERS, spelt out: registering the parser imports nothing of the server.
+    p.add_argument("--provider", choices=("auto", "cuda", "openvino", "cpu"), default="auto",
+                   help="with --model: the onnxruntime execution provider (default auto)")
     p.add_argument("--api-key", default=None,
                    help="the server's API key (default: $YOLO3D_API_KEY)")
     p.add_argument("--format", choices=FORMATS, default="table",
-                   help="table (default), json (the server's answer, with the file), or kitti "
-                        "(KITTI result lines; needs --calib)")
+                   help="table (default), json (the answers, with their file or message, as one "
+                        "document), jsonl (one line per frame, as it comes), or kitti (KITTI "
+                        "result lines; needs --calib)")
+    p.add_argument("--out", default=None, metavar="OUT.mcap",
+                   help="write the clouds and the boxes (Foxglove SceneUpdate: cubes in class "
+                        "colours with labels) to an MCAP file, on the frames' timestamps and "
+                        "frame ids")
+    p.add_argument("--rerun", default=None, metavar="OUT.rrd",
+                   help="log the clouds and the boxes to a Rerun recording (needs rerun-sdk)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="let --out and --rerun replace existing files")
     p.add_argument("--calib", default=None,
                    help="a KITTI calib file for every frame, or a folder of <frame>.txt calib "
                         "files (KITTI's training/calib): adds camera-frame boxes")
@@ -69,7 +104,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="with --format kitti: write <frame>.txt result files here (a folder "
                         "`yolo3d eval --pred` reads) instead of printing the lines")
     p.add_argument("--show", default=None, metavar="OUT.png",
-                   help="draw a bird's-eye view with the boxes; several files write "
+                   help="draw a bird's-eye view with the boxes; several frames write "
                         "OUT_<frame>.png each")
     p.add_argument("--score-threshold", type=float, default=None,
                    help="keep boxes scoring at least this, 0..1 (default: the model's)")
@@ -93,7 +128,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="camera image size for the 2D boxes of --calib (default 1242 375)")
     p.add_argument("--corners", action="store_true",
                    help="with --format json: each box's 8 corners")
-    p.add_argument("--concurrency", type=int, default=4, help="requests in flight (default 4)")
+    p.add_argument("--concurrency", type=int, default=4,
+                   help="with --url: requests in flight (default 4)")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds per attempt (default 30)")
     p.add_argument("--retries", type=int, default=3,
                    help="extra attempts when the server is unreachable or busy (default 3)")
@@ -123,19 +159,28 @@ def run(args: argparse.Namespace) -> int:
         # The output was piped into `head` and the reader left: nobody's mistake.
         sys.stderr.close()
         return 0
-    except (CommandError, OSError, ValueError, ImportError, Yolo3DConnectionError) as e:
+    except Yolo3DConnectionError as e:  # the server's, not a frame's: no frame named
+        return _fail(str(e), 2)
+    except (CommandError, OSError, ValueError, ImportError) as e:
         # OSError: a file that cannot be read or written (a missing --show folder's parent
         # is created, an unwritable one is the user's to fix). ValueError: also a file --show
-        # cannot read, a bad --extrinsic. ImportError: --show of a .pcd without pypcd4.
-        return _fail(str(e), 2)
+        # cannot read, a bad --extrinsic, a bundle --model cannot run, what --model's detector
+        # refuses as the server would. ImportError: --show of a .pcd without pypcd4, a bag
+        # without rosbags, --model without onnxruntime.
+        return _fail(_where(e) + str(e), 2)
     except Yolo3DHTTPError as e:
-        where = f"{args.files[e.item]}: " if e.item is not None else (
-            f"{args.files[0]}: " if len(args.files) == 1 else "")
+        where = _where(e)
         if e.is_client_error:
             return _fail(f"{where}the server refused the request (HTTP {e.status}): {e.detail}", 2)
         return _fail(f"{where}the server failed (HTTP {e.status}): {e.detail}", 1)
     except Yolo3DError as e:
         return _fail(str(e), 1)
+
+
+def _where(e: Exception) -> str:
+    """'FRAME: ' for an error of one frame (_detect_in_order marks them), else ''."""
+    where = getattr(e, "where", None)
+    return f"{where}: " if where else ""
 
 
 def _fail(message: str, status: int) -> int:
@@ -144,14 +189,14 @@ def _fail(message: str, status: int) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    url = args.url or os.environ.get("YOLO3D_URL")
-    if not url:
-        raise CommandError("no server given: pass --url URL (or set YOLO3D_URL)")
+    local = args.model is not None
+    url = args.url or (None if local else os.environ.get("YOLO3D_URL"))
+    if local and args.url:
+        raise CommandError("give --url (a server) or --model (a bundle, here), not both")
+    if not local and not url:
+        raise CommandError("no server given: pass --url URL (or set YOLO3D_URL), or --model "
+                           "BUNDLE to detect here without a server")
     api_key = args.api_key or os.environ.get("YOLO3D_API_KEY") or None
-    files = [Path(f) for f in args.files]
-    for f in files:
-        if not f.is_file():
-            raise CommandError(f"no such file: {f}")
     if args.format == "kitti" and not args.calib:
         raise CommandError("--format kitti needs --calib: KITTI result lines are boxes in the "
                            "camera frame, which only the calib relates to the LiDAR's")
@@ -159,102 +204,272 @@ def _run(args: argparse.Namespace) -> int:
         raise CommandError("--out-dir writes KITTI result files: use it with --format kitti")
     if args.concurrency < 1:
         raise CommandError(f"--concurrency must be >= 1, got {args.concurrency}")
-    if (args.show or args.out_dir) and len(files) > 1:
-        stems = [f.stem for f in files]
-        repeated = sorted({s for s in stems if stems.count(s) > 1})
-        if repeated:
-            raise CommandError(f"several files are named {repeated[0]}: their "
-                               f"{'pictures' if args.show else 'result files'} would "
-                               "overwrite each other")
-    calibs = _calibs(args.calib, files)
-    shows = _show_paths(args.show, files)
+    for option, path in (("--out", args.out), ("--rerun", args.rerun)):
+        if path and Path(path).exists() and not args.overwrite:
+            raise CommandError(f"{option} {path} already exists: pass --overwrite to replace it")
     extrinsic = sensor_frame.load_extrinsic(args.extrinsic) if args.extrinsic else None
     if extrinsic is not None and args.sensor_height is not None:
         raise CommandError("give --sensor-height or --extrinsic, not both: the extrinsic's "
                            "translation holds the sensor's height")
+    try:
+        source = recording.open_source([Path(f) for f in args.files], args.topic,
+                                       args.input_format)
+    except recording.RecordingError as e:
+        raise CommandError(str(e)) from None
+    with source:
+        if source.kind == "files":
+            _check_names(args, source.files)
+        calib_of = _calib_lookup(args.calib, source)
+        options = dict(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
+                       classes=args.classes, max_detections=args.max_detections,
+                       point_dims=args.point_dims, reflectance_scale=args.reflectance_scale,
+                       corners=args.corners, sensor_height=args.sensor_height,
+                       extrinsic=extrinsic)
+        if args.image_size:
+            options.update(image_width=args.image_size[0], image_height=args.image_size[1])
+        if local:
+            from yolo3d.client.local import LocalDetector
 
-    options = dict(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
-                   classes=args.classes, max_detections=args.max_detections,
-                   point_dims=args.point_dims, reflectance_scale=args.reflectance_scale,
-                   corners=args.corners, input_format=args.input_format,
-                   sensor_height=args.sensor_height, extrinsic=extrinsic)
-    if args.image_size:
-        options.update(image_width=args.image_size[0], image_height=args.image_size[1])
+            detector = LocalDetector(args.model, provider=args.provider)
+        else:
+            from yolo3d.client.sdk import Yolo3DClient
 
-    from yolo3d.client.sdk import Yolo3DClient
-
-    with Yolo3DClient(url, timeout=args.timeout, retries=args.retries, api_key=api_key) as client:
-        progress, close_bar = _progress_bar(len(files))
-        try:
-            results = client.detect_many(files, concurrency=args.concurrency, calib=calibs,
-                                         progress=progress, **options)
-        finally:
-            close_bar()
-        ranges = _model_ranges(client) if shows else None
-
-    for f, r in zip(files, results):
-        for note in (r.input.warnings if r.input else []):
-            print(f"yolo3d detect: warning: {f}: {note}", file=sys.stderr)
-    if args.format == "table":
-        print("\n\n".join(format_table(f, r) for f, r in zip(files, results)))
-    elif args.format == "json":
-        objs = [{"file": str(f), **r.model_dump(mode="json", by_alias=True)}
-                for f, r in zip(files, results)]
-        print(json.dumps(objs[0] if len(objs) == 1 else objs, indent=2))
-    else:
-        _write_kitti(files, results, Path(args.out_dir) if args.out_dir else None)
-
-    for f, r, out in zip(files, results, shows):
-        points = _read_points(f, args.input_format, args.point_dims, r.input)
-        render_bev(points, r.detections, out, ranges, title=f"{f.name}: {len(points)} points, "
-                                                            f"{len(r.detections)} detections")
-        print(f"wrote {out}", file=sys.stderr)
+            detector = Yolo3DClient(url, timeout=args.timeout, retries=args.retries,
+                                    api_key=api_key)
+        with detector, Outputs(args, source, detector) as outputs:
+            progress = _progress_bar(source.total)
+            try:
+                for frame, result in _detect_in_order(detector, source, calib_of, options,
+                                                      1 if local else args.concurrency):
+                    outputs.add(frame, result)
+                    progress.update()
+            finally:
+                progress.close()
     return 0
 
 
-def _calibs(calib: str | None, files: list[Path]) -> list[Path | None]:
-    """--calib (a file for all, or a folder of <stem>.txt) -> one calib path (or None) per file."""
+def _check_names(args: argparse.Namespace, files: list[Path]) -> None:
+    """Outputs named by the frame (--show's pictures, --out-dir's files) need unique names."""
+    if not (args.show or args.out_dir):
+        return
+    stems = [f.stem for f in files]
+    repeated = sorted({s for s in stems if stems.count(s) > 1})
+    if repeated:
+        raise CommandError(f"several files are named {repeated[0]}: their "
+                           f"{'pictures' if args.show else 'result files'} would "
+                           "overwrite each other")
+
+
+def frame_label(frame: recording.Frame) -> str:
+    """How messages name a frame: its file, or its topic and message index."""
+    return str(frame.path) if frame.path is not None else f"{frame.topic} message {frame.index}"
+
+
+def frame_meta(frame: recording.Frame) -> dict:
+    """The keys that say which frame a JSON answer is of: the file, or the message's topic,
+    index, header stamp, receive time and frame id."""
+    if frame.path is not None:
+        return {"file": str(frame.path)}
+    return {"topic": frame.topic, "index": frame.index, "stamp_ns": frame.stamp_ns,
+            "log_time_ns": frame.log_time_ns, "frame_id": frame.frame_id}
+
+
+def _detect_in_order(detector, source: recording.Source, calib_of, options: dict,
+                     concurrency: int):
+    """-> (frame, DetectResponse) for each frame of the source, in its order, with up to
+    `concurrency` requests in flight; the frames are read as they are needed, so a long drive
+    is never held in memory whole. A failure names its frame (the exception's `where`)."""
+    def one(frame: recording.Frame):
+        return detector.detect(frame.data, input_format=frame.format, calib=calib_of(frame),
+                               **options)
+
+    def result(frame, future):
+        try:
+            return frame, future.result()
+        except Exception as e:
+            e.where = frame_label(frame)
+            raise
+
+    pool = ThreadPoolExecutor(max_workers=concurrency, thread_name_prefix="yolo3d-detect")
+    pending: deque = deque()
+    try:
+        for frame in source:
+            pending.append((frame, pool.submit(one, frame)))
+            if len(pending) >= concurrency:
+                yield result(*pending.popleft())
+        while pending:
+            yield result(*pending.popleft())
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+class Outputs:
+    """Where each frame's answer goes, as it comes: stdout (a table block, JSON collected into
+    one document, a JSON line, KITTI lines or result files), --show's pictures, --out's MCAP
+    and --rerun's recording. A context manager: the JSON document is printed and the
+    recordings closed when it ends."""
+
+    def __init__(self, args: argparse.Namespace, source: recording.Source, detector):
+        self.args, self.total = args, source.total
+        self.out_dir = Path(args.out_dir) if args.out_dir else None
+        self.json: list[dict] = []
+        self.warned: set[str] = set()
+        self.count = 0
+        self.ranges = _model_ranges(detector) if args.show else None
+        self.scenes = []
+        for path, make in ((args.out, _mcap_writer), (args.rerun, _rerun_writer)):
+            if path:
+                self.scenes.append(make(Path(path), args.overwrite))
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+
+    def __enter__(self) -> Outputs:
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        for scene in self.scenes:
+            scene.close()
+        if exc_type is None:
+            if self.args.format == "json":
+                print(json.dumps(self.json[0] if len(self.json) == 1 else self.json, indent=2))
+            for path in (self.args.out, self.args.rerun):
+                if path:
+                    print(f"wrote {path} ({self.count} frames)", file=sys.stderr)
+
+    def add(self, frame: recording.Frame, r: DetectResponse) -> None:
+        args, label, i = self.args, frame_label(frame), self.count
+        self.count += 1
+        for note in (r.input.warnings if r.input else []):
+            if note not in self.warned:  # a drive's thousand frames warn once, not a thousand
+                self.warned.add(note)
+                print(f"yolo3d detect: warning: {label}: {note}", file=sys.stderr)
+        if args.format == "table":
+            print(("\n" if i else "") + format_table(label, r))
+        elif args.format in ("json", "jsonl"):
+            obj = {**frame_meta(frame), **r.model_dump(mode="json", by_alias=True)}
+            if args.format == "json":
+                self.json.append(obj)
+            else:
+                print(json.dumps(obj), flush=True)
+        else:
+            self._kitti(frame, label, r, i)
+        if self.scenes or args.show:
+            raw = _sensor_points(frame, r.input, args.point_dims)
+        for scene in self.scenes:
+            scene.write(frame.log_time_ns, frame.stamp_ns, frame.frame_id, raw,
+                        _scene_boxes(r))
+        if args.show:
+            out = _show_path(args.show, frame.name, self.total)
+            transform = r.input.transform if r.input else None
+            points = sensor_frame.apply_transform(raw, np.array(transform) if transform else None)
+            render_bev(points, r.detections, out, self.ranges,
+                       title=f"{Path(label).name}: {len(points)} points, "
+                             f"{len(r.detections)} detections")
+            print(f"wrote {out}", file=sys.stderr)
+
+    def _kitti(self, frame: recording.Frame, label: str, r: DetectResponse, i: int) -> None:
+        lines = kitti_lines(r)
+        if self.out_dir is not None:
+            target = self.out_dir / f"{frame.name}.txt"
+            target.write_text("".join(line + "\n" for line in lines))
+            print(f"wrote {target} ({len(lines)} objects)", file=sys.stderr)
+            return
+        if self.total > 1:  # as `head` separates files, so the blocks can be split again
+            print(f"{'' if i == 0 else chr(10)}==> {label} <==")
+        for line in lines:
+            print(line)
+
+
+def _calib_lookup(calib: str | None, source: recording.Source):
+    """--calib -> frame -> its calib path (or None): one file for every frame, or a folder of
+    <frame>.txt (KITTI's training/calib), checked for every file before anything is sent."""
     if calib is None:
-        return [None] * len(files)
+        return lambda frame: None
     path = Path(calib)
-    if path.is_dir():
-        per_file = [path / f"{f.stem}.txt" for f in files]
-        missing = [str(c) for c in per_file if not c.is_file()]
-        if missing:
-            raise CommandError(f"--calib folder {path} has no calib for "
-                               f"{', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
-        return per_file
-    if not path.is_file():
+    if path.is_file():
+        return lambda frame: path
+    if not path.is_dir():
         raise CommandError(f"no such calib file or folder: {path}")
-    return [path] * len(files)
+    if source.kind != "files":
+        raise CommandError(f"--calib {path} is a folder of calibs by file name; a recording's "
+                           "frames share one: give a calib file")
+    stems = [Path(f).stem for f in source.files]
+    missing = [str(path / f"{s}.txt") for s in stems if not (path / f"{s}.txt").is_file()]
+    if missing:
+        raise CommandError(f"--calib folder {path} has no calib for "
+                           f"{', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
+    return lambda frame: path / f"{frame.name}.txt"
 
 
-def _show_paths(show: str | None, files: list[Path]) -> list[Path]:
-    """--show OUT.png -> the PNG of each file: OUT.png for one, OUT_<stem>.png for several."""
-    if show is None:
-        return []
+def _show_path(show: str, name: str, total: int) -> Path:
+    """--show OUT.png -> a frame's PNG: OUT.png for one frame, OUT_<name>.png for several."""
     out = Path(show)
-    if len(files) == 1:
-        return [out]
-    return [out.with_name(f"{out.stem}_{f.stem}{out.suffix or '.png'}") for f in files]
+    if total == 1:
+        return out
+    return out.with_name(f"{out.stem}_{name}{out.suffix or '.png'}")
+
+
+class _NoBar:
+    def update(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _progress_bar(total: int):
-    """-> (detect_many's progress callback or False, closer): a tqdm bar on stderr for several
-    files, shown only on a terminal so that logs and captured output stay clean."""
+    """A tqdm bar on stderr for several frames (update() per frame, close()), shown only on a
+    terminal so that logs and captured output stay clean."""
     if total < 2:
-        return False, lambda: None
+        return _NoBar()
     from tqdm import tqdm
 
-    bar = tqdm(total=total, desc="detect", unit="frame", file=sys.stderr, disable=None,
-               leave=False)
-    return (lambda done, _total: bar.update(done - bar.n)), bar.close
+    return tqdm(total=total, desc="detect", unit="frame", file=sys.stderr, disable=None,
+                leave=False)
 
 
-def format_table(file: Path, r: DetectResponse) -> str:
-    """One file's block: a header, a row per detection, a summary line."""
+def _sensor_points(frame: recording.Frame, info: InputInfo | None,
+                   point_dims: int | None) -> np.ndarray:
+    """A frame's points (N, 4) float32 in its sensor's frame, read as the detector read them
+    (format, reflectance scale), before any --sensor-height / --extrinsic move."""
+    fmt = info.format if info is not None else frame.format
+    scale = info.reflectance_scale if info is not None else pointcloud.AUTO
+    points, _ = pointcloud.read_cloud(frame.data, fmt, reflectance_scale=scale,
+                                      point_dims=point_dims or pointcloud.KITTI_BIN_COLUMNS)
+    return points
+
+
+def _scene_boxes(r: DetectResponse):
+    """An answer's detections -> scene_log.SceneBoxes in the sensor's frame (the answer's boxes
+    are in the model's; input.transform took the points there)."""
+    from yolo3d.scene_log import SceneBoxes
+
+    boxes = np.array([[d.x, d.y, d.z, d.l, d.w, d.h, d.yaw] for d in r.detections],
+                     dtype=np.float64).reshape(-1, 7)
+    transform = r.input.transform if r.input is not None else None
+    centres, quaternions = sensor_frame.boxes_to_sensor(
+        boxes, np.array(transform) if transform is not None else None)
+    return SceneBoxes(centres, boxes[:, 3:6].copy(), quaternions,
+                      [d.cls for d in r.detections],
+                      np.array([d.score for d in r.detections], dtype=np.float64))
+
+
+def _mcap_writer(path: Path, overwrite: bool):
+    from yolo3d.scene_log import McapSceneWriter
+
+    return McapSceneWriter(path, overwrite=overwrite)
+
+
+def _rerun_writer(path: Path, overwrite: bool):
+    from yolo3d.scene_log import RerunSceneWriter
+
+    return RerunSceneWriter(path, overwrite=overwrite)
+
+
+def format_table(label: str | Path, r: DetectResponse) -> str:
+    """One frame's block: a header (its label: the file), a row per detection, a summary line."""
     n = len(r.detections)
-    lines = [f"{file}: {n} detection{'s' if n != 1 else ''}"]
+    lines = [f"{label}: {n} detection{'s' if n != 1 else ''}"]
     if n:
         lines.append(f"  {'class':<11}{'score':>6}{'x':>9}{'y':>8}{'z':>7}"
                      f"{'l':>7}{'w':>6}{'h':>6}{'yaw':>8}")
@@ -306,34 +521,7 @@ def kitti_lines(r: DetectResponse) -> list[str]:
     return lines
 
 
-def _write_kitti(files: list[Path], results: list[DetectResponse], out_dir: Path | None) -> None:
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for f, r in zip(files, results):
-            lines = kitti_lines(r)
-            target = out_dir / f"{f.stem}.txt"
-            target.write_text("".join(line + "\n" for line in lines))
-            print(f"wrote {target} ({len(lines)} objects)", file=sys.stderr)
-        return
-    for i, (f, r) in enumerate(zip(files, results)):
-        if len(files) > 1:  # as `head` separates files, so the blocks can be split again
-            print(f"{'' if i == 0 else chr(10)}==> {f} <==")
-        for line in kitti_lines(r):
-            print(line)
-
-
-def _read_points(path: Path, input_format: str | None, point_dims: int | None,
-                 info: InputInfo | None) -> np.ndarray:
-    """A file --show draws -> points (N, 4) float32 in the frame of the boxes: read as the
-    server read it (info.format), moved by the 4x4 it applied."""
-    fmt = info.format if info is not None else input_format
-    points, _ = pointcloud.read_cloud(path, fmt, point_dims=point_dims or
-                                      pointcloud.KITTI_BIN_COLUMNS)
-    transform = info.transform if info is not None else None
-    return sensor_frame.apply_transform(points, np.array(transform) if transform else None)
-
-
-def _model_ranges(client: Yolo3DClient) -> dict[str, tuple[float, float]] | None:
+def _model_ranges(client: Yolo3DClient | LocalDetector) -> dict[str, tuple[float, float]] | None:
     """The served model's x/y/z ranges from /v1/model's manifest, or None if it has none."""
     config = client.model_info().get("manifest", {}).get("config", {})
     try:

@@ -175,3 +175,63 @@ def bad_files(small: np.ndarray, tmp_path: Path) -> list[tuple[str, str, bytes, 
         ("npz of random bytes", "npz", np.random.default_rng(3).bytes(300), ["not an .npz file"]),
         ("bin not whole rows", "bin", small.tobytes()[:-3], ["not a whole number of points"]),
     ]
+
+
+# ---- ROS 2 bags (rosbags) -----------------------------------------------------------------
+
+POINTS_TOPIC = "/velodyne_points"
+BAG_FRAME_ID = "velo_link"
+FIELD_FLOAT32 = 7  # sensor_msgs/PointField.FLOAT32
+
+
+def pointcloud2(points: np.ndarray, stamp_ns: int, frame_id: str = BAG_FRAME_ID, *,
+                height: int = 1, row_padding: int = 0, names=("x", "y", "z", "intensity"),
+                extra_field: bool = False):
+    """points (N, 4) float32 -> a rosbags sensor_msgs/msg/PointCloud2: float32 fields `names`,
+    height rows of N / height points (an organised cloud), row_padding bytes after each row,
+    and with extra_field a 2-element 'pad' field (count 2) after them, which readers skip."""
+    from rosbags.typesys import Stores, get_typestore
+
+    types = get_typestore(Stores.ROS2_HUMBLE).types
+    field = types["sensor_msgs/msg/PointField"]
+    fields = [field(name=n, offset=4 * i, datatype=FIELD_FLOAT32, count=1)
+              for i, n in enumerate(names)]
+    step = 16
+    if extra_field:
+        fields.append(field(name="pad", offset=16, datatype=FIELD_FLOAT32, count=2))
+        step = 24
+    width = len(points) // height
+    rows = np.zeros((height, width * step + row_padding), dtype=np.uint8)
+    packed = np.zeros((len(points), step // 4), dtype="<f4")
+    packed[:, :4] = points
+    rows[:, :width * step] = packed.view(np.uint8).reshape(height, width * step)
+    return types["sensor_msgs/msg/PointCloud2"](
+        header=types["std_msgs/msg/Header"](
+            stamp=types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9,
+                                                      nanosec=stamp_ns % 10**9),
+            frame_id=frame_id),
+        height=height, width=width, fields=fields, is_bigendian=False, point_step=step,
+        row_step=width * step + row_padding, data=rows.reshape(-1), is_dense=False)
+
+
+def write_bag(messages: list, path: Path, storage: str, topic: str = POINTS_TOPIC,
+              log_times: list[int] | None = None, other_topics: dict | None = None) -> Path:
+    """PointCloud2 messages -> a ROS 2 bag folder at `path` (storage "mcap" or "sqlite3",
+    written by rosbags, as `ros2 bag record` lays it out): the messages on `topic` at
+    log_times (default: their header stamps + 1 ms); other_topics {topic: msgtype} adds empty
+    connections. -> the bag's data file (.mcap or .db3)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
+    msgtype = "sensor_msgs/msg/PointCloud2"
+    with Writer(path, version=8, storage_plugin=plugin) as writer:
+        conn = writer.add_connection(topic, msgtype, typestore=typestore)
+        for name, other in (other_topics or {}).items():
+            writer.add_connection(name, other, typestore=typestore)
+        for i, msg in enumerate(messages):
+            stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+            t = log_times[i] if log_times is not None else stamp + 1_000_000
+            writer.write(conn, t, typestore.serialize_cdr(msg, msgtype))
+    return path / f"{path.name}{'.mcap' if storage == 'mcap' else '.db3'}"

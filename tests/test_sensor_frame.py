@@ -101,3 +101,41 @@ def test_the_text_forms_read_back_exactly(tmp_path):
         sensor_frame.load_extrinsic(tmp_path / "missing.txt")
     with pytest.raises(ValueError, match="16 numbers"):
         sensor_frame.parse_extrinsic("1,0,0,zero")
+
+
+def _matrix(q: np.ndarray) -> np.ndarray:
+    """A unit quaternion x, y, z, w -> its rotation matrix (3, 3)."""
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def test_quaternions_of_any_rotation_half_turns_included():
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(300, 3, 3)))
+    rot = q * np.sign(np.linalg.det(q))[:, None, None]  # proper rotations only
+    half_turns = [np.diag([-1.0, -1.0, 1.0]), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1, -1])]
+    rot = np.concatenate([rot, half_turns, [np.eye(3)]])
+    quats = sensor_frame.rotation_quaternions(rot)
+    np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-12)
+    assert (quats[:, 3] >= 0).all()
+    for m, qt in zip(rot, quats):
+        np.testing.assert_allclose(_matrix(qt), m, atol=1e-9)
+
+
+def test_boxes_go_back_into_the_sensors_frame():
+    boxes = np.array([[10.0, 2.0, -0.9, 4.0, 1.7, 1.5, np.pi / 2],
+                      [5.0, -3.0, -1.0, 0.8, 0.6, 1.7, -3.0]])
+    centres, quats = sensor_frame.boxes_to_sensor(boxes, None)
+    np.testing.assert_array_equal(centres, boxes[:, :3])
+    np.testing.assert_allclose(quats[0], [0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
+    # A sensor 0.27 m higher and turned 90 degrees left about z (its x is the car's y).
+    extrinsic = np.array([[0.0, -1, 0, 0.5], [1, 0, 0, 0], [0, 0, 1, 0.27], [0, 0, 0, 1]])
+    centres, quats = sensor_frame.boxes_to_sensor(boxes, extrinsic)
+    # Moving the box back with the extrinsic gives the model's box again.
+    back = centres @ extrinsic[:3, :3].T + extrinsic[:3, 3]
+    np.testing.assert_allclose(back, boxes[:, :3], atol=1e-12)
+    for box, q in zip(boxes, quats):
+        heading = extrinsic[:3, :3] @ _matrix(q)[:, 0]  # the box's +x, in the model's frame
+        np.testing.assert_allclose(heading, [np.cos(box[6]), np.sin(box[6]), 0], atol=1e-12)

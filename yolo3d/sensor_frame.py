@@ -139,5 +139,52 @@ def apply_transform(points: np.ndarray, transform: np.ndarray | None) -> np.ndar
     return out
 
 
+def boxes_to_sensor(boxes: np.ndarray, transform: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (M, 7) in the model's frame (x, y, z centre, l, w, h, yaw about z) -> their
+    centres (M, 3) and orientations (M, 4) quaternions x, y, z, w in the sensor's frame, the
+    frame transform (4, 4) (sensor -> model; None: the same frame) came from. A box stays
+    upright in the model's frame; in a tilted sensor's frame it is tilted too, so the
+    orientation is a full rotation, not a yaw."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    yaw = boxes[:, 6]
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.zeros((len(boxes), 3, 3))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+    centres = boxes[:, :3]
+    if transform is not None:
+        r_inv = np.asarray(transform, dtype=np.float64)[:3, :3].T
+        centres = (centres - transform[:3, 3]) @ r_inv.T
+        rot = r_inv[None] @ rot
+    return centres, rotation_quaternions(rot)
+
+
+def rotation_quaternions(rot: np.ndarray) -> np.ndarray:
+    """Rotation matrices (M, 3, 3) -> unit quaternions (M, 4) x, y, z, w with w >= 0. Each is
+    taken from the largest of the four diagonal combinations, so none divides by a number
+    near zero (a rotation near 180 degrees)."""
+    rot = np.asarray(rot, dtype=np.float64).reshape(-1, 3, 3)
+    q = np.zeros((len(rot), 4))
+    for i, m in enumerate(rot):
+        trace = m[0, 0] + m[1, 1] + m[2, 2]
+        diag = [trace, m[0, 0], m[1, 1], m[2, 2]]
+        k = int(np.argmax(diag))
+        if k == 0:
+            w = np.sqrt(1.0 + trace) / 2
+            q[i] = [(m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w),
+                    (m[1, 0] - m[0, 1]) / (4 * w), w]
+        else:
+            a, b, c = {1: (0, 1, 2), 2: (1, 2, 0), 3: (2, 0, 1)}[k]
+            v = np.sqrt(1.0 + m[a, a] - m[b, b] - m[c, c]) / 2
+            out = np.zeros(4)
+            out[a] = v
+            out[b] = (m[b, a] + m[a, b]) / (4 * v)
+            out[c] = (m[c, a] + m[a, c]) / (4 * v)
+            out[3] = (m[c, b] - m[b, c]) / (4 * v)
+            q[i] = out
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return np.where(q[:, 3:] < 0, -q, q)
+
+
 def _row(values: np.ndarray) -> str:
     return " ".join(f"{v:g}" for v in values)
