@@ -48,8 +48,6 @@ if TYPE_CHECKING:
     from yolo3d.client.sdk import Yolo3DClient
 
 FORMATS = ("table", "json", "jsonl", "kitti")
-CLASS_COLOURS = {"Car": "#e6194b", "Pedestrian": "#4363d8", "Cyclist": "#f58231"}
-OTHER_COLOUR = "#911eb4"
 
 
 class CommandError(Exception):
@@ -106,6 +104,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--show", default=None, metavar="OUT.png",
                    help="draw a bird's-eye view with the boxes; several frames write "
                         "OUT_<frame>.png each")
+    p.add_argument("--theme", choices=("light", "dark"), default="light",
+                   help="--show's ground: light (default) or dark")
     p.add_argument("--score-threshold", type=float, default=None,
                    help="keep boxes scoring at least this, 0..1 (default: the model's)")
     p.add_argument("--nms-iou", type=float, default=None,
@@ -364,7 +364,7 @@ class Outputs:
             points = sensor_frame.apply_transform(raw, np.array(transform) if transform else None)
             render_bev(points, r.detections, out, self.ranges,
                        title=f"{Path(label).name}: {len(points)} points, "
-                             f"{len(r.detections)} detections")
+                             f"{len(r.detections)} detections", theme=args.theme)
             print(f"wrote {out}", file=sys.stderr)
 
     def _kitti(self, frame: recording.Frame, label: str, r: DetectResponse, i: int) -> None:
@@ -531,40 +531,16 @@ def _model_ranges(client: Yolo3DClient | LocalDetector) -> dict[str, tuple[float
         return None
 
 
-def _ranges_from_points(points: np.ndarray) -> dict[str, tuple[float, float]]:
-    """A view around the bulk of the cloud (2nd..98th percentile), for a model without ranges."""
-    xyz = points[np.isfinite(points[:, :3]).all(axis=1), :3]
-    if len(xyz) == 0:
-        return {"x_range": (0.0, 70.0), "y_range": (-40.0, 40.0), "z_range": (-3.0, 1.0)}
-    lo, hi = np.percentile(xyz, 2, axis=0), np.percentile(xyz, 98, axis=0)
-    return {k: (float(lo[i]), float(max(hi[i], lo[i] + 1.0)))
-            for i, k in enumerate(("x_range", "y_range", "z_range"))}
-
-
 def render_bev(points: np.ndarray, detections: list[Detection], out: Path,
                ranges: dict[str, tuple[float, float]] | None = None,
-               title: str | None = None) -> Path:
-    """points (N, >=3) LiDAR frame + detections -> a bird's-eye-view PNG at `out` (returned).
-
+               title: str | None = None, theme: str = "light") -> Path:
+    """points (N, >=3) LiDAR frame + detections -> a bird's-eye-view PNG at `out` (returned):
+    drawing.detections_picture (points coloured by height with its scale, each box's footprint
+    and heading tick in its class's colour, labels that do not overlap, a legend, a scale bar).
     ranges: the x/y/z ranges of the view ("x_range": (lo, hi), ...), the bulk of the cloud when
-    None. x (forward) points up, y (left) to the left, as seen from above. Points are grey,
-    darker the higher (the highest point of each 0.1 m pixel); each box is its rotated footprint
-    in its class's colour with a tick from the centre to the front, so a box facing the wrong
-    way shows."""
-    plt = drawing.pyplot()
-    ranges = ranges or _ranges_from_points(points)
-    fig, ax = plt.subplots(figsize=(7, 6.6), dpi=130)
-    # vmin below 0 keeps the lowest points a visible light grey rather than white.
-    drawing.draw_bev_points(ax, points, ranges["x_range"], ranges["y_range"], ranges["z_range"],
-                            cmap="Greys", vmin=-0.35, vmax=1.0, background="white", title=title)
-    if detections:
-        x, y, l, w, yaw = np.array([[d.x, d.y, d.l, d.w, d.yaw] for d in detections]).T
-        drawing.draw_footprints(ax, x, y, l, w, yaw,
-                                [CLASS_COLOURS.get(d.cls, OTHER_COLOUR) for d in detections],
-                                [f"{d.cls} {d.score:.2f}" for d in detections])
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    None; theme "light" or "dark"."""
+    boxes = np.array([[d.x, d.y, d.z, d.l, d.w, d.h, d.yaw] for d in detections],
+                     dtype=np.float64).reshape(-1, 7)
+    return drawing.detections_picture(points, boxes, [d.cls for d in detections],
+                                      np.array([d.score for d in detections]), out,
+                                      ranges=ranges, title=title, theme=theme)

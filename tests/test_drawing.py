@@ -91,3 +91,240 @@ def test_a_box_beyond_the_view_keeps_the_view_and_colours_are_per_box():
     assert [t.get_text() for t in ax.texts] == ["far"]  # an empty label draws nothing
     assert ax.get_title() == "t" and ax.get_xlabel() == "y (m, left +)"
     plt.close(fig)
+
+
+# --- detections_picture: the readable BEV of one frame's detections ---------------------------
+
+VIEW = {"x_range": (0.0, 70.4), "y_range": (-40.0, 40.0), "z_range": (-3.0, 1.0)}
+
+
+def _car(x, y, yaw=0.0):
+    return [x, y, -1.0, 4.0, 1.8, 1.5, yaw]
+
+
+def _luminance(rgb) -> float:
+    c = np.asarray(rgb, dtype=np.float64)[:3]
+    c = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return float(c @ [0.2126, 0.7152, 0.0722])
+
+
+def _contrast(a, b) -> float:
+    lo, hi = sorted([_luminance(a), _luminance(b)])
+    return (hi + 0.05) / (lo + 0.05)
+
+
+def _labels(fig):
+    return [t for t in fig.axes[0].texts if t.get_gid() == "label"]
+
+
+def _extents(fig, artists):
+    renderer = fig.canvas.get_renderer()
+    return [a.get_window_extent(renderer) for a in artists]
+
+
+def _assert_apart(extents):
+    for i, a in enumerate(extents):
+        for b in extents[i + 1:]:
+            assert not a.overlaps(b), (a, b)
+
+
+def test_the_picture_is_written(tmp_path):
+    plt = drawing.pyplot()
+    pts = np.array([[10.0, 0.0, -1.5, 0.3], [20.0, 5.0, 0.0, 0.9]])
+    out = drawing.detections_picture(pts, np.array([_car(15, 2)]), ["Car"], [0.87],
+                                     tmp_path / "sub" / "bev.png", ranges=VIEW, title="t")
+    assert out == tmp_path / "sub" / "bev.png"
+    image = plt.imread(out)
+    assert image.ndim == 3 and image.shape[0] > 400 and image.shape[1] > 400
+    assert plt.get_fignums() == []  # the figure is closed, a loop over frames leaks nothing
+
+
+def test_labels_whose_default_places_collide_are_drawn_apart():
+    plt = drawing.pyplot()
+    boxes = np.array([_car(20.0, 1.2), _car(20.0, -1.2)])
+    fig = drawing.detections_figure(np.zeros((0, 4)), boxes, ["Car", "Car"], [0.87, 0.91],
+                                    ranges=VIEW)
+    labels = _labels(fig)
+    assert sorted(t.get_text() for t in labels) == ["Car 0.87", "Car 0.91"]
+    a, b = _extents(fig, labels)
+    # Both labels' first choice is centred above their boxes, which are closer on the screen
+    # than a label is wide: drawn there, they would overlap.
+    centres = fig.axes[0].transData.transform([[1.2, 20.0], [-1.2, 20.0]])
+    assert abs(centres[0, 0] - centres[1, 0]) < min(a.width, b.width)
+    assert not a.overlaps(b)
+    # ... and each stays by its own box: within four label heights of its centre row.
+    for label, box in zip(labels, boxes):
+        mid = fig.axes[0].transData.transform([[box[1], box[0]]])[0]
+        ext = label.get_window_extent(fig.canvas.get_renderer())
+        assert abs((ext.y0 + ext.y1) / 2 - mid[1]) < 4 * ext.height
+    plt.close(fig)
+
+
+def test_a_crowd_of_labels_never_overlaps_and_far_ones_get_leader_lines():
+    plt = drawing.pyplot()
+    rng = np.random.default_rng(3)
+    centres = np.array([[x, y] for x in np.arange(10.0, 25.0, 2.6) for y in np.arange(-4, 4, 2.0)])
+    boxes = np.array([_car(x, y, rng.uniform(-0.3, 0.3)) for x, y in centres])
+    names = ["Car"] * (len(boxes) - 2) + ["Pedestrian", "Cyclist"]
+    fig = drawing.detections_figure(np.zeros((0, 4)), boxes, names, rng.uniform(0.5, 1, len(boxes)),
+                                    ranges=VIEW)
+    labels = _labels(fig)
+    assert len(labels) == len(boxes)
+    scale = [p for p in fig.axes[0].patches if p.get_gid() == "scale bar"]
+    _assert_apart(_extents(fig, labels) + _extents(fig, scale))
+    assert [line for line in fig.axes[0].lines if line.get_gid() == "leader"]
+    plt.close(fig)
+
+
+def test_the_legend_lists_the_classes_present_with_their_counts():
+    plt = drawing.pyplot()
+    names = ["Pedestrian", "Car", "Van", "Car"]
+    boxes = np.array([_car(10 + 8 * i, 0) for i in range(4)])
+    fig = drawing.detections_figure(np.zeros((0, 3)), boxes, names, [0.6, 0.7, 0.8, np.nan],
+                                    ranges=VIEW)
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["Car (2)", "Pedestrian (1)", "Van (1)"]
+    patches = legend.get_patches()
+    from matplotlib.colors import to_hex
+    assert [to_hex(p.get_facecolor()) for p in patches] == [
+        drawing.CLASS_COLOURS["Car"], drawing.CLASS_COLOURS["Pedestrian"], drawing.OTHER_COLOUR]
+    # A NaN score labels the box with its name alone.
+    assert sorted(t.get_text() for t in _labels(fig)) == ["Car", "Car 0.70", "Pedestrian 0.60",
+                                                          "Van 0.80"]
+    plt.close(fig)
+
+
+def test_the_scale_bar_is_ten_metres_on_the_screen_for_an_80_m_view():
+    plt = drawing.pyplot()
+    fig = drawing.detections_figure(np.zeros((0, 4)), np.zeros((0, 7)), [], [], ranges=VIEW,
+                                    theme="dark")
+    ax = fig.axes[0]
+    (text,) = [t for t in ax.texts if t.get_gid() == "scale bar"]
+    assert text.get_text() == "10 m"
+    (bar,) = [line for line in ax.lines if line.get_gid() == "scale bar"]
+    ends = bar.get_transform().transform(np.c_[bar.get_xdata(), bar.get_ydata()])
+    metres = ax.transData.transform([[0.0, 30.0], [10.0, 30.0]])
+    assert abs(ends[1, 0] - ends[0, 0]) == pytest.approx(abs(metres[1, 0] - metres[0, 0]),
+                                                         rel=1e-6)
+    # In the lower-left corner, inside the axes.
+    box = ax.get_window_extent(fig.canvas.get_renderer())
+    assert box.x0 < ends.min(axis=0)[0] < box.x0 + 0.1 * box.width
+    assert box.y0 < ends[0, 1] < box.y0 + 0.1 * box.height
+    plt.close(fig)
+
+
+@pytest.mark.parametrize("span, length", [(80.0, 10.0), (30.0, 5.0), (7.0, 1.0), (0.3, 0.05),
+                                          (1000.0, 200.0), (0.0, 1.0)])
+def test_scale_length_is_a_round_fifth_of_the_view_or_less(span, length):
+    assert drawing.scale_length(span) == pytest.approx(length)
+
+
+@pytest.mark.parametrize("theme", ["light", "dark"])
+def test_points_stand_out_from_the_ground_at_every_height(theme):
+    plt = drawing.pyplot()
+    # Three filled 3 m squares of points at the bottom, middle and top of z_range.
+    grid = np.stack(np.meshgrid(np.arange(0, 3, 0.05), np.arange(0, 3, 0.05)), -1).reshape(-1, 2)
+    patches = {(20.0, 20.0): -3.0, (35.0, 0.0): -1.0, (50.0, -20.0): 1.0}
+    pts = np.vstack([np.c_[grid + [x, y], np.full(len(grid), z)] for (x, y), z in patches.items()])
+    fig = drawing.detections_figure(pts, np.zeros((0, 7)), [], [], ranges=VIEW, theme=theme)
+    fig.canvas.draw()
+    rgba = np.asarray(fig.canvas.buffer_rgba())[..., :3] / 255.0
+    height = rgba.shape[0]
+    ax = fig.axes[0]
+
+    def pixel(x, y):
+        u, v = ax.transData.transform([[y, x]])[0]
+        return rgba[height - 1 - int(v), int(u)]
+
+    ground = pixel(60.0, 30.0)  # no point there
+    from matplotlib.colors import to_rgb
+    np.testing.assert_allclose(ground, to_rgb(drawing.THEMES[theme]["background"]), atol=1 / 255)
+    for (x, y) in patches:
+        assert _contrast(pixel(x + 1.5, y + 1.5), ground) > 2.9
+    plt.close(fig)
+
+
+def test_the_colour_bar_shows_the_real_heights_of_z_range():
+    plt = drawing.pyplot()
+    view = dict(VIEW, z_range=(-2.5, 1.5))
+    fig = drawing.detections_figure(np.array([[10.0, 0.0, 0.0]]), np.zeros((0, 7)), [], [],
+                                    ranges=view)
+    (bar,) = [a for a in fig.axes if a.get_ylabel() == "height z (m)"]
+    assert bar.get_ylim() == pytest.approx((-2.5, 1.5))
+    plt.close(fig)
+
+
+def test_an_empty_cloud_without_boxes_still_draws(tmp_path):
+    plt = drawing.pyplot()
+    for points in (np.zeros((0, 4)), np.zeros(0), []):
+        out = drawing.detections_picture(points, np.zeros((0, 7)), [], [], tmp_path / "e.png")
+        assert plt.imread(out).shape[0] > 100
+    fig = drawing.detections_figure(np.zeros((0, 4)), [], [], [], theme="dark")
+    assert not fig.legends and "no detections" in [t.get_text() for t in fig.texts]
+    assert fig.axes[0].get_ylim() == pytest.approx((0.0, 70.0))  # ranges_from_points' default
+    plt.close(fig)
+
+
+def test_ranges_from_points_fit_the_bulk_of_the_cloud():
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(0, 50, 1000), rng.uniform(-20, 20, 1000), np.full(1000, -1.0)]
+    pts = np.vstack([pts, [[500.0, 300.0, 40.0]], [[np.nan, 0.0, 0.0]]])
+    r = drawing.ranges_from_points(pts)
+    assert r["x_range"] == pytest.approx((1.0, 49.0), abs=1.0)
+    assert r["y_range"] == pytest.approx((-19.2, 19.2), abs=1.0)
+    assert r["z_range"] == pytest.approx((-1.0, 0.0))  # at least 1 m wide
+    assert drawing.ranges_from_points(np.zeros((0, 4))) == {
+        "x_range": (0.0, 70.0), "y_range": (-40.0, 40.0), "z_range": (-3.0, 1.0)}
+
+
+@pytest.mark.parametrize("theme", ["light", "dark"])
+def test_class_colours_read_on_both_grounds(theme):
+    ground = drawing.THEMES[theme]["background"]
+    from matplotlib.colors import to_rgb
+    for colour in [*drawing.CLASS_COLOURS.values(), drawing.OTHER_COLOUR]:
+        assert _contrast(to_rgb(colour), to_rgb(ground)) >= 4.0, colour
+
+
+def test_a_mismatch_of_boxes_names_and_scores_or_an_unknown_theme_is_refused():
+    with pytest.raises(ValueError):
+        drawing.detections_figure(np.zeros((0, 4)), np.zeros((2, 7)), ["Car"], [0.5, 0.6])
+    with pytest.raises(ValueError, match="theme"):
+        drawing.detections_figure(np.zeros((0, 4)), [], [], [], theme="sepia")
+
+
+def test_draw_footprints_halo_and_returned_corners():
+    plt, fig, ax = _axes()
+    corners = drawing.draw_footprints(ax, [20.0], [3.0], [4.0], [2.0], [0.0], "#ff0000",
+                                      lw=2.0, halo="white")
+    np.testing.assert_allclose(corners, drawing.footprints([20.0], [3.0], [4.0], [2.0], [0.0]))
+    assert all(line.get_linewidth() == 2.0 and line.get_path_effects() for line in ax.lines)
+    plt.close(fig)
+
+
+def test_the_module_imports_without_matplotlib():
+    import subprocess
+    import sys
+    code = ("import sys; sys.modules['matplotlib'] = None; import yolo3d.drawing as d; "
+            "print(d.ranges_from_points(d.np.zeros((0, 3)))['x_range'])")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == "(0.0, 70.0)", done.stderr
+
+
+@pytest.mark.parametrize("span", [80.0, 200.0])
+def test_a_lone_point_is_a_dot_of_several_pixels_however_wide_the_view(span):
+    # At BEV_PIXEL cells a wide view has more cells than the picture pixels, and shrinking
+    # drops most lone points; even at 80 m a 0.1 m cell is barely one pixel.
+    plt = drawing.pyplot()
+    rng = np.random.default_rng(1)
+    view = {"x_range": (0.0, 0.88 * span), "y_range": (-span / 2, span / 2), "z_range": (-3.0, 1.0)}
+    pts = np.c_[rng.uniform(0.1, 0.85, 30) * span, rng.uniform(-0.45, 0.45, 30) * span,
+                np.full(30, -1.0)]
+    fig = drawing.detections_figure(pts, np.zeros((0, 7)), [], [], ranges=view)
+    fig.canvas.draw()
+    rgba = np.asarray(fig.canvas.buffer_rgba())[..., :3].astype(int)
+    screen = fig.axes[0].transData.transform(pts[:, [1, 0]])
+    for u, v in screen:
+        row, col = rgba.shape[0] - 1 - int(v), int(u)
+        window = rgba[row - 3:row + 4, col - 3:col + 4]
+        assert (np.abs(window - 255).max(axis=-1) > 40).sum() >= 4
+    plt.close(fig)

@@ -12,10 +12,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import REPO
+from yolo3d.drawing import CLASS_COLOURS, OTHER_COLOUR
 from yolo3d.scene_log import (
     BOX_ALPHA,
-    CLASS_COLOURS,
-    OTHER_COLOUR,
     McapSceneWriter,
     RerunSceneWriter,
     SceneBoxes,

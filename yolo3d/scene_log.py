@@ -25,8 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-CLASS_COLOURS = {"Car": "#e6194b", "Pedestrian": "#4363d8", "Cyclist": "#f58231"}
-OTHER_COLOUR = "#911eb4"
+from yolo3d import drawing
 
 # Translucent so the points inside a box stay visible.
 BOX_ALPHA = 0.4
@@ -123,9 +122,10 @@ def boxes_from_yaw(boxes: np.ndarray, names: Sequence[str], scores: np.ndarray) 
     return SceneBoxes(arr[:, 0:3], arr[:, 3:6], quaternions, list(names), scores_arr)
 
 
-def class_colour(name: str) -> tuple[float, float, float]:
-    """A class name -> its (3,) r, g, b in 0..1 (OTHER_COLOUR for classes without one)."""
-    hex_colour = CLASS_COLOURS.get(name, OTHER_COLOUR).lstrip("#")
+def class_rgb(name: str) -> tuple[float, float, float]:
+    """A class name -> its (3,) r, g, b in 0..1: drawing.class_colour's "#rrggbb" (OTHER_COLOUR
+    for classes without one)."""
+    hex_colour = drawing.class_colour(name).lstrip("#")
     return tuple(int(hex_colour[i:i + 2], 16) / 255.0 for i in (0, 2, 4))  # type: ignore[return-value]
 
 
@@ -242,7 +242,7 @@ class McapSceneWriter:
         length, width, height = (float(v) for v in boxes.sizes[i])
         qx, qy, qz, qw = (float(v) for v in boxes.quaternions[i])
         name, score = boxes.names[i], float(boxes.scores[i])
-        r, g, b = class_colour(name)
+        r, g, b = class_rgb(name)
         cube = m.CubePrimitive(
             pose=m.Pose(position=m.Vector3(x=cx, y=cy, z=cz),
                         orientation=m.Quaternion(x=qx, y=qy, z=qz, w=qw)),
@@ -360,7 +360,7 @@ class RerunSceneWriter:
         rec.log(self._points_entity.format(frame_id=frame),
                 rr.Points3D(pts[:, :3], colors=reflectance_colours(pts[:, 3])))
         alpha = round(BOX_ALPHA * 255)
-        colours = np.array([[round(c * 255) for c in class_colour(n)] + [alpha] for n in boxes.names],
+        colours = np.array([[round(c * 255) for c in class_rgb(n)] + [alpha] for n in boxes.names],
                            dtype=np.uint8).reshape(-1, 4)
         # Logged even when M == 0: an empty batch replaces the last frame's boxes.
         rec.log(self._boxes_entity.format(frame_id=frame), rr.Boxes3D(

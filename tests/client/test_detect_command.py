@@ -13,7 +13,8 @@ import pytest
 
 from tests.conftest import REPO
 from tests.serving import free_port
-from yolo3d.client.command import CLASS_COLOURS, add_parser, render_bev
+from yolo3d.client.command import add_parser, render_bev
+from yolo3d.drawing import CLASS_COLOURS
 from yolo3d.client.models import Detection
 
 FRAMES = ("000000", "000001", "000002")
