@@ -142,8 +142,8 @@ def input_transform(query: DetectQuery, pipeline: Pipeline) -> np.ndarray | None
         raise ClientError(422, str(e)) from None
 
 
-async def read_upload(request: Request, settings: Settings) -> Upload:
-    """The points (and the calib, if any) of a raw or a multipart body."""
+def _check_length(request: Request, settings: Settings) -> None:
+    """413 at once for a Content-Length over the cap, 400 for one that is not a number."""
     length = request.headers.get("content-length")
     if length is not None:
         if not length.isdigit():
@@ -151,10 +151,20 @@ async def read_upload(request: Request, settings: Settings) -> Upload:
         if int(length) > settings.max_body_bytes:
             raise ClientError(413, f"request body of {length} bytes is over the limit of "
                                    f"{settings.max_body_bytes} bytes")
+
+
+async def read_body(request: Request, settings: Settings) -> bytes:
+    """The whole body, capped in size (413) and time (408), whatever its type."""
+    _check_length(request, settings)
+    return b"".join([c async for c in _limited_stream(request, settings)])
+
+
+async def read_upload(request: Request, settings: Settings) -> Upload:
+    """The points (and the calib, if any) of a raw or a multipart body."""
+    _check_length(request, settings)
     ctype = _media_type(request.headers.get("content-type"))
     if ctype in pointcloud.FORMAT_OF_MEDIA_TYPE:
-        chunks = [c async for c in _limited_stream(request, settings)]
-        return Upload(b"".join(chunks), ctype)
+        return Upload(b"".join([c async for c in _limited_stream(request, settings)]), ctype)
     if ctype == MULTIPART:
         parser = MultiPartParser(Headers(scope=request.scope), _limited_stream(request, settings),
                                  max_files=2, max_fields=2, max_part_size=settings.max_body_bytes)
