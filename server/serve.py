@@ -1,17 +1,25 @@
 """`yolo3d serve`: the settings, the checks made before the port is bound, logging, and uvicorn
-with one worker (the model loaded here, first) or several (each loads its own)."""
+with one worker (the model loaded here, first) or several (each loads its own; their metrics
+meet in one directory, so that any worker's /metrics reports the whole server)."""
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import re
+import shutil
 import signal
 import sys
+import tempfile
+from pathlib import Path
+from typing import Iterator
 
 import uvicorn
 from pydantic import ValidationError
 
 from yolo3d.server.app import create_app, load_pipeline
-from yolo3d.server.bundle import load_bundle
+from yolo3d.server.bundle import Bundle, load_bundle
+from yolo3d.server.metrics import MULTIPROC_ENV
 from yolo3d.server.pipeline import resolve_runtime
 from yolo3d.server.settings import Settings
 
@@ -27,6 +35,15 @@ def serve(given: dict[str, object]) -> int:
     logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s: %(message)s")
     common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
                   timeout_graceful_shutdown=30, timeout_keep_alive=5)
+    with _metrics_dir(settings.workers) as metrics_dir:
+        return _run(settings, given, bundle, metrics_dir, common)
+
+
+def _run(settings: Settings, given: dict[str, object], bundle: Bundle, metrics_dir: str | None,
+         common: dict) -> int:
+    """serve()'s part after the checks: takes the settings, what the command line set, the
+    checked bundle, the multiprocess metrics directory (or None) and uvicorn's common options;
+    serves until a signal and -> 0."""
     pipeline = None
     if settings.workers == 1:
         # Loaded before the port is bound, so that a bundle failing at load time (a graph's
@@ -34,6 +51,9 @@ def serve(given: dict[str, object]) -> int:
         pipeline = load_pipeline(settings)
     print(f"yolo3d serve: {bundle.name} ({bundle.preset}, {bundle.hash}) on "
           f"http://{settings.host}:{settings.port}", file=sys.stderr, flush=True)
+    if metrics_dir:
+        print(f"yolo3d serve: metrics of every worker in {metrics_dir} ({MULTIPROC_ENV})",
+              file=sys.stderr, flush=True)
     # uvicorn drains in-flight requests on SIGTERM, then re-raises the signal; a drained
     # shutdown is a clean exit, so the re-raised signal ends the process with status 0.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
@@ -45,6 +65,40 @@ def serve(given: dict[str, object]) -> int:
             os.environ[f"YOLO3D_{key.upper()}"] = str(value)
         uvicorn.run("yolo3d.server.app:create_app", factory=True, workers=settings.workers, **common)
     return 0
+
+
+# What prometheus-client writes there (counter_PID.db, gauge_livesum_PID.db, ...).
+_METRICS_FILE = re.compile(r"(counter|histogram|summary|gauge_[a-z]+)_[^/]+\.db")
+
+
+@contextlib.contextmanager
+def _metrics_dir(workers: int) -> Iterator[str | None]:
+    """The directory where the `workers` worker processes keep their metrics, set as
+    PROMETHEUS_MULTIPROC_DIR for them to inherit; yields its path, or None for one worker (its
+    metrics stay in memory). An operator's PROMETHEUS_MULTIPROC_DIR is used as given (emptied of
+    an earlier run's metrics files, and kept); else a fresh temporary directory is made, and
+    removed when the server stops. ValueError when the operator's is not a directory."""
+    given = os.environ.get(MULTIPROC_ENV)
+    if given:
+        if not Path(given).is_dir():
+            raise ValueError(f"{MULTIPROC_ENV}: {given} is not a directory")
+        # An earlier run's counts would be added to this one's, and its workers' gauges would
+        # never go away.
+        for f in Path(given).iterdir():
+            if _METRICS_FILE.fullmatch(f.name):
+                f.unlink(missing_ok=True)
+        yield given
+        return
+    if workers == 1:
+        yield None
+        return
+    path = tempfile.mkdtemp(prefix="yolo3d-metrics-")
+    os.environ[MULTIPROC_ENV] = path
+    try:
+        yield path
+    finally:
+        del os.environ[MULTIPROC_ENV]
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def _settings(given: dict[str, object]) -> Settings:

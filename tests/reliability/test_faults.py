@@ -56,7 +56,8 @@ BODY_TIMEOUT_S = 5
 HANG_S = 90  # a bound on every wait: reaching it means something hung
 TIMEOUT = httpx.Timeout(HANG_S)
 # The routes that are open by design; everything else the app serves needs the key.
-OPEN_ROUTES = {"/healthz", "/readyz", "/metrics"}
+# The Open Inference Protocol's server metadata and health are open, as /healthz and /readyz.
+OPEN_ROUTES = {"/healthz", "/readyz", "/metrics", "/v2", "/v2/health/live", "/v2/health/ready"}
 DOCS_ROUTES = {"/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"}
 
 
