@@ -17,6 +17,7 @@ from typing import Iterator
 import uvicorn
 from pydantic import ValidationError
 
+from yolo3d.server import connections
 from yolo3d.server.app import create_app, load_pipeline
 from yolo3d.server.bundle import Bundle, load_bundle
 from yolo3d.server.metrics import MULTIPROC_ENV
@@ -33,8 +34,11 @@ def serve(given: dict[str, object]) -> int:
     bundle = load_bundle(settings.model)
     resolve_runtime(settings.provider, settings.precision, bundle)  # cuda asked, none here: say so
     logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s: %(message)s")
+    # Every worker's connections read their deadline from the environment they inherit.
+    os.environ[connections.HEADER_TIMEOUT_ENV] = str(settings.header_timeout_s)
     common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
-                  timeout_graceful_shutdown=30, timeout_keep_alive=5)
+                  timeout_graceful_shutdown=30, timeout_keep_alive=5,
+                  http=connections.IMPORT_PATH)
     with _metrics_dir(settings.workers) as metrics_dir:
         return _run(settings, given, bundle, metrics_dir, common)
 

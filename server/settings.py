@@ -36,5 +36,9 @@ class Settings(BaseSettings):
     # An upload that has not arrived whole after this long is cut off (a slow or stalled client
     # must not hold a connection and its buffer forever).
     body_timeout_s: float = Field(default=30.0, gt=0)
+    # A connection must send a whole request head this soon after it opens (or after its last
+    # response), else it is closed (server/connections.py): idle and trickling connections
+    # otherwise held their sockets without end.
+    header_timeout_s: float = Field(default=10.0, gt=0)
     warmup_rounds: int = Field(default=2, ge=0)
     log_level: str = "info"

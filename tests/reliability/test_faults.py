@@ -397,7 +397,8 @@ def test_a_slow_loris_upload_is_cut_off_and_frees_its_slot(guarded, frames):
 
 def test_idle_connections_and_trickled_headers_do_not_take_the_slot(guarded, frames):
     """Connections that never finish their headers are not requests yet: the one slot stays
-    free for a real one (uvicorn itself keeps such connections open: docs/RELIABILITY.md)."""
+    free for a real one while they are open (until their head deadline closes them,
+    tests/server/test_connections.py)."""
     url, _ = guarded
     idle = [_connect(url) for _ in range(4)]
     slow = _connect(url)
