@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/load_run.py [--duration 60] [--clients 8]      # load, fixed time
     .venv/bin/python benchmarks/load_run.py --requests 3000 [--clients 2]      # the memory check
     .venv/bin/python benchmarks/load_run.py --url http://HOST:PORT [--pid PID] # a running server
+    .venv/bin/python benchmarks/load_run.py --workers 2 --duration 60          # 2 worker processes
 
 Without --url it starts `yolo3d serve` itself on a free localhost port (the shipped bundle, CPU EP,
 one inference at a time and a queue of --max-queue, 4 by default, so 8 clients overload it) and
@@ -60,13 +61,26 @@ BOX_KEYS = ("x", "y", "z", "l", "w", "h", "yaw")
 
 
 def rss_mb(pid: int) -> float | None:
-    """The process's resident set size in MB (VmRSS), None when it cannot be read."""
+    """The resident set size in MB (VmRSS) of the process and all its descendants (the worker
+    processes of `--workers N`), None when the process itself cannot be read."""
     try:
         text = Path(f"/proc/{pid}/status").read_text()
     except OSError:
         return None
     m = re.search(r"^VmRSS:\s+(\d+) kB", text, re.M)
-    return int(m.group(1)) / 1024 if m else None
+    own = int(m.group(1)) / 1024 if m else 0.0
+    return own + sum(rss_mb(child) or 0.0 for child in _children(pid))
+
+
+def _children(pid: int) -> list[int]:
+    """The pids of the process's children (of every one of its threads)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
 
 
 @dataclass
@@ -254,6 +268,11 @@ def main() -> int:
     ap.add_argument("--max-queue", type=int, default=4,
                     help="of the server started here (default 4)")
     ap.add_argument("--retry-after", type=int, default=1, help="of the server started here")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="worker processes of the server started here (RSS: all of them)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="onnxruntime threads per session of the server started here (default: "
+                         "all cores; with --workers 2 on 2 cores, 1 each)")
     ap.add_argument("--data", default=str(SAMPLES), help="KITTI root holding training/velodyne")
     ap.add_argument("--rss-csv", default=None, help="write the RSS samples (requests, MB) here")
     args = ap.parse_args()
@@ -276,7 +295,9 @@ def main() -> int:
                    "YOLO3D_RETRY_AFTER_S": str(args.retry_after), "YOLO3D_LOG_LEVEL": "warning"}
             if args.api_key:
                 env["YOLO3D_API_KEY"] = args.api_key
-            serve_args = ["--provider", args.provider] + (["--model", args.model] if args.model else [])
+            serve_args = (["--provider", args.provider, "--workers", str(args.workers)]
+                          + (["--threads", str(args.threads)] if args.threads else [])
+                          + (["--model", args.model] if args.model else []))
             url, proc, _ = stack.enter_context(serve_process(env=env, args=serve_args,
                                                              ready_timeout=180))
             pid = proc.pid

@@ -119,8 +119,11 @@ async def _lifespan(app: FastAPI, given: Pipeline | None):
 
 
 async def _client_error(request: Request, e: ClientError) -> JSONResponse:
+    """A refusal -> its answer: {"detail": ...} on /v1, the Open Inference Protocol's
+    {"error": ...} on /v2 (Triton's client reads only that key, e.g. for a 401)."""
     request.app.state.service.metrics.reject(e.reason)
-    return JSONResponse({"detail": e.detail}, status_code=e.status, headers=e.headers)
+    key = "error" if request.url.path.startswith("/v2") else "detail"
+    return JSONResponse({key: e.detail}, status_code=e.status, headers=e.headers)
 
 
 async def _invalid(request: Request, e: RequestValidationError) -> JSONResponse:

@@ -438,15 +438,22 @@ def test_the_api_key_guards_every_route_but_health_and_docs(guarded):
     assert OPEN_ROUTES <= {p for p, _ in routes}
     assert {("/v1/detect", "POST"), ("/v1/model", "GET")} <= set(guarded_routes)
     with httpx.Client(base_url=url, timeout=TIMEOUT) as c:
-        for path, method in guarded_routes:
+        model = c.get("/v1/model", headers=AUTH).json()
+        for template, method in guarded_routes:
+            # The Open Inference Protocol's paths name the model and its version (the hash).
+            path = template.format(name=model["name"], version=model["hash"])
             for headers in ({}, {"authorization": "Bearer wrong"}, {"authorization": KEY},
                             {"authorization": f"Basic {KEY}"}):
                 r = c.request(method, path, content=b"", headers={**OCTET, **headers})
                 assert r.status_code == 401, (method, path, headers, r.status_code, r.text)
                 assert r.headers["www-authenticate"] == "Bearer"
-                assert "API key" in r.json()["detail"]
+                # /v2 answers in the protocol's shape, {"error": ...}
+                assert "API key" in r.json()["error" if path.startswith("/v2") else "detail"]
             ok = c.request(method, path, content=b"", headers={**OCTET, **AUTH})
-            assert ok.status_code == 200, (method, path, ok.text)
+            # With the key, the request itself is judged: an empty body is an empty cloud for
+            # /v1/detect (200) and not an inference request for /v2 (400).
+            want = 400 if path.endswith("/infer") else 200
+            assert ok.status_code == want, (method, path, ok.text)
         for path in sorted(OPEN_ROUTES | {"/docs", "/openapi.json"}):
             assert c.get(path).status_code == 200, path
     # No route escapes the schema (include_in_schema=False) and so this check: the app's own

@@ -248,7 +248,11 @@ def test_schemathesis_checks_pass_on_every_operation(run, api_schema):
     # Every operation of the schema was called, in more than one phase.
     labels = {op.ok().label for op in api_schema.get_all_operations()}
     assert labels == {label for _, label, *_ in run.requests} == {
-        "POST /v1/detect", "GET /v1/model", "GET /healthz", "GET /readyz", "GET /metrics"}
+        "POST /v1/detect", "GET /v1/model", "GET /healthz", "GET /readyz", "GET /metrics",
+        "GET /v2", "GET /v2/health/live", "GET /v2/health/ready", "GET /v2/models/{name}",
+        "GET /v2/models/{name}/versions/{version}", "GET /v2/models/{name}/ready",
+        "GET /v2/models/{name}/versions/{version}/ready", "POST /v2/models/{name}/infer",
+        "POST /v2/models/{name}/versions/{version}/infer"}
     assert {phase for phase, *_ in run.requests} >= {"coverage", "fuzzing"}
 
 
