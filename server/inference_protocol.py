@@ -39,7 +39,7 @@ from yolo3d import pointcloud, sensor_frame
 from yolo3d.server.pipeline import Pipeline, PipelineResult
 from yolo3d.server.request import DetectQuery, detect_options, input_transform, read_body
 from yolo3d.server.schemas import API_VERSION
-from yolo3d.server.service import ClientError, ServiceDep, ready_pipeline, require_key
+from yolo3d.server.service import ClientError, ServiceDep, admit, ready_pipeline, require_key
 
 HEADER_LENGTH = "Inference-Header-Content-Length"
 POINTS = "points"
@@ -205,10 +205,7 @@ async def infer(name: str, request: Request, service: ServiceDep, version: str |
         pipeline = ready_pipeline(service)
         _model(name, version, pipeline)
         settings, gate = service.settings, service.gate
-        if not gate.enter():
-            raise ClientError(503, f"server busy: {gate.capacity} requests are already "
-                                   "running or queued; retry shortly",
-                              {"Retry-After": str(settings.retry_after_s)}, reason="overloaded")
+        admit(service)
         try:
             t0 = time.perf_counter()
             body = await read_body(request, settings)

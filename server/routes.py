@@ -20,7 +20,7 @@ from yolo3d.server.pipeline import Pipeline
 from yolo3d.server.request import (DetectQuery, detect_options, input_transform, parse_calib,
                                    read_points, read_upload)
 from yolo3d.server.schemas import DetectResponse, ErrorResponse
-from yolo3d.server.service import ClientError, ServiceDep, ready_pipeline, require_key
+from yolo3d.server.service import ServiceDep, admit, ready_pipeline, require_key
 
 ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 408, 413, 415, 422, 503)}
 # The body is read by hand (streamed, capped), so FastAPI cannot describe it: the schema says it.
@@ -47,10 +47,7 @@ async def detect(request: Request, query: Annotated[DetectQuery, Query()], servi
     options = detect_options(query, pipeline)
     transform = input_transform(query, pipeline)
     settings, gate = service.settings, service.gate
-    if not gate.enter():
-        raise ClientError(503, f"server busy: {gate.capacity} requests are already "
-                               "running or queued; retry shortly",
-                          {"Retry-After": str(settings.retry_after_s)}, reason="overloaded")
+    admit(service)
     try:
         t0 = time.perf_counter()
         upload = await read_upload(request, settings)

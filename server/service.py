@@ -82,6 +82,17 @@ def require_key(request: Request, service: ServiceDep) -> None:
                           {"WWW-Authenticate": "Bearer"})
 
 
+def admit(service: Service) -> None:
+    """A place in the admission gate for one inference (the caller leaves it with
+    service.gate.leave()); 503 with Retry-After at once when every place is taken."""
+    gate = service.gate
+    if not gate.enter():
+        raise ClientError(503, f"server busy: {gate.capacity} requests are already "
+                               "running or queued; retry shortly",
+                          {"Retry-After": str(service.settings.retry_after_s)},
+                          reason="overloaded")
+
+
 def ready_pipeline(service: ServiceDep) -> Pipeline:
     """The loaded pipeline; 503 with Retry-After before the model is loaded and warmed up."""
     if not service.ready or service.pipeline is None:

@@ -9,6 +9,7 @@ import re
 import tempfile
 import socket
 import subprocess
+import threading
 import sys
 import time
 import urllib.error
@@ -39,6 +40,30 @@ def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> None:
             pass
         time.sleep(0.2)
     raise RuntimeError(f"{url} not ready after {timeout} s")
+
+
+@contextlib.contextmanager
+def trickling(s: socket.socket, every: float = 0.1) -> Iterator[None]:
+    """While inside, a thread sends `s` one more header line every `every` seconds (a head
+    that never ends), until the block is left or the server closes the socket."""
+    stop = threading.Event()
+
+    def trickle() -> None:
+        i = 0
+        while not stop.wait(every):
+            try:
+                s.sendall(f"X-Slow-{i}: {i}\r\n".encode())
+            except OSError:
+                return
+            i += 1
+
+    sender = threading.Thread(target=trickle, daemon=True)
+    sender.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        sender.join(5)
 
 
 def read_answer(s: socket.socket) -> bytes:

@@ -43,7 +43,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import KITTI_SAMPLES, REPO, SAMPLE_IDS
-from tests.serving import free_port, read_answer, serve_process
+from tests.serving import free_port, read_answer, serve_process, trickling
 from yolo3d.model import kitti
 from yolo3d.server.bundle import DEFAULT_BUNDLE, sha256
 from yolo3d.server.pipeline import Pipeline
@@ -404,26 +404,12 @@ def test_idle_connections_and_trickled_headers_do_not_take_the_slot(guarded, fra
     slow = _connect(url)
     slow.sendall(f"POST /v1/detect HTTP/1.1\r\nHost: x\r\n"
                  f"Authorization: {AUTH['authorization']}\r\n".encode())
-    stop = threading.Event()
-
-    def trickle():
-        i = 0
-        while not stop.wait(0.1):
-            try:
-                slow.sendall(f"X-Slow-{i}: {i}\r\n".encode())
-            except OSError:
-                return
-            i += 1
-
-    sender = threading.Thread(target=trickle, daemon=True)
-    sender.start()
     try:
-        for f in frames:
-            _same(_detect(url, f), f)
-        assert _metric(url, "yolo3d_in_flight") == 0
+        with trickling(slow):
+            for f in frames:
+                _same(_detect(url, f), f)
+            assert _metric(url, "yolo3d_in_flight") == 0
     finally:
-        stop.set()
-        sender.join(HANG_S)
         for s in [*idle, slow]:
             s.close()
 

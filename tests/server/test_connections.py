@@ -5,13 +5,12 @@ within the deadline; a keep-alive connection gets the deadline again after each 
 from __future__ import annotations
 
 import socket
-import threading
 import time
 from urllib.parse import urlsplit
 
 import pytest
 
-from tests.serving import read_answer, serve
+from tests.serving import read_answer, serve, trickling
 
 DEADLINE_S = 1.0
 # Far above the deadline: a busy machine may be slow to close, never early (a lower bound is
@@ -50,26 +49,10 @@ def test_trickled_headers_do_not_keep_a_connection(url):
     s = _connect(url)
     t0 = time.monotonic()
     s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
-    stop = threading.Event()
-
-    def trickle():
-        i = 0
-        while not stop.wait(0.1):
-            try:
-                s.sendall(f"X-Slow-{i}: {i}\r\n".encode())
-            except OSError:
-                return
-            i += 1
-
-    sender = threading.Thread(target=trickle, daemon=True)
-    sender.start()
-    try:
+    with trickling(s):
         # Bytes keep coming, yet the head is never whole: closed all the same.
         assert _closed_after(s, t0) >= DEADLINE_S * 0.9
-    finally:
-        stop.set()
-        sender.join(5)
-        s.close()
+    s.close()
 
 
 def test_a_head_in_time_is_served_and_its_body_is_not_cut(url):
