@@ -15,6 +15,10 @@ from yolo3d.model.nms import Detections
 
 # points (N, 4) float32 -> Detections
 Detector = Callable[[np.ndarray], Detections]
+# What a frame's own files can be wrong with: missing or unreadable (OSError), truncated or
+# malformed (kitti.KittiFormatError, a ValueError). `yolo3d predict` reports such a frame and
+# goes on with the others; an error past the reading (the detector's) stops the run.
+FRAME_ERRORS = (OSError, ValueError)
 
 
 def detections_to_labels(det: Detections, config: Config, calib: kitti.Calib,
@@ -34,6 +38,23 @@ def split_frame_ids(root: Path, split: str | Path) -> list[str]:
     return kitti.read_image_set(path)
 
 
+def read_frame(root: Path, frame_id: str) -> tuple[np.ndarray, kitti.Calib, tuple[int, int]]:
+    """One frame of a KITTI-layout root -> (points (N, 4) float32 LiDAR frame, its calib,
+    image 2's (width, height)). Raises FRAME_ERRORS for a missing or malformed file."""
+    paths = kitti.FramePaths(Path(root), frame_id)
+    return kitti.read_velodyne(paths.velodyne), kitti.read_calib(paths.calib), paths.image_size()
+
+
+def frame_results(detect: Detector, points: np.ndarray, calib: kitti.Calib,
+                  image_size: tuple[int, int], config: Config,
+                  crop_to_fov: bool = False) -> kitti.Labels:
+    """Run `detect` on one frame's points (N, 4) -> its result Labels (camera frame, 2D boxes
+    in an image of image_size: width, height). crop_to_fov feeds only camera 2's view."""
+    if crop_to_fov:
+        points = points[geometry.in_camera_fov(points, calib, image_size)]
+    return detections_to_labels(detect(points), config, calib, image_size)
+
+
 def predict_split(detect: Detector, root: Path, frame_ids: list[str], config: Config,
                   crop_to_fov: bool = False, progress: bool = False
                   ) -> tuple[list[kitti.Labels], list[kitti.Labels]]:
@@ -43,14 +64,9 @@ def predict_split(detect: Detector, root: Path, frame_ids: list[str], config: Co
 
     gts, dts = [], []
     for fid in tqdm(frame_ids, desc="predict", disable=not progress, leave=False, unit="frame"):
-        paths = kitti.FramePaths(Path(root), fid)
-        points = kitti.read_velodyne(paths.velodyne)
-        calib = kitti.read_calib(paths.calib)
-        size = paths.image_size()
-        if crop_to_fov:
-            points = points[geometry.in_camera_fov(points, calib, size)]
-        dts.append(detections_to_labels(detect(points), config, calib, size))
-        gts.append(kitti.read_labels(paths.label) if paths.label.exists() else kitti.Labels())
+        dts.append(frame_results(detect, *read_frame(root, fid), config, crop_to_fov))
+        label = kitti.FramePaths(Path(root), fid).label
+        gts.append(kitti.read_labels(label) if label.exists() else kitti.Labels())
     return gts, dts
 
 
@@ -65,7 +81,34 @@ def write_results(out: Path, frame_ids: list[str], results: list[kitti.Labels]) 
 def predict_to_dir(detect: Detector, root: Path, frame_ids: list[str], out: Path, config: Config,
                    crop_to_fov: bool = False, progress: bool = True) -> int:
     """Run `detect` over frames of a KITTI-layout root and write one result file per frame
-    into `out`; returns the number of frames."""
-    _, results = predict_split(detect, root, frame_ids, config, crop_to_fov, progress)
-    write_results(out, frame_ids, results)
+    into `out`; returns the number of frames. A frame whose own files cannot be read
+    (read_frame: FRAME_ERRORS) gets no result file and the others are still written;
+    FramesFailed then names each such frame."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    failures = {}
+    for fid in tqdm(frame_ids, desc="predict", disable=not progress, leave=False, unit="frame"):
+        try:
+            frame = read_frame(root, fid)
+        except FRAME_ERRORS as e:
+            failures[fid] = str(e)
+            continue
+        kitti.write_labels(out / f"{fid}.txt", frame_results(detect, *frame, config, crop_to_fov))
+    if failures:
+        raise FramesFailed(failures, len(frame_ids), out)
     return len(frame_ids)
+
+
+class FramesFailed(ValueError):
+    """Some frames of a run could not be read; the others' result files were written.
+    `failures`: frame id -> the reason, in the order the frames were listed."""
+
+    def __init__(self, failures: dict[str, str], total: int, out: Path):
+        """failures: frame id -> reason; total: the frames of the run; out: the results' folder."""
+        self.failures = dict(failures)
+        reasons = "; ".join(f"{fid}: {why}" for fid, why in self.failures.items())
+        super().__init__(f"{len(failures)} of {total} frames failed ({', '.join(failures)}); "
+                         f"the other {total - len(failures)} result files are in {out}. "
+                         f"{reasons}")

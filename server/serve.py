@@ -38,7 +38,10 @@ def serve(given: dict[str, object]) -> int:
     os.environ[connections.HEADER_TIMEOUT_ENV] = str(settings.header_timeout_s)
     common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
                   timeout_graceful_shutdown=30, timeout_keep_alive=5,
-                  http=connections.IMPORT_PATH)
+                  http=connections.IMPORT_PATH,
+                  # asyncio's loop whatever else is installed (Ray brings uvloop): the service
+                  # runs on the loop its image has and its tests ran on.
+                  loop="asyncio")
     with _metrics_dir(settings.workers) as metrics_dir:
         return _run(settings, given, bundle, metrics_dir, common)
 

@@ -125,6 +125,19 @@ def _predict(args: argparse.Namespace) -> int:
     from yolo3d.model.results import predict_to_dir, split_frame_ids
 
     ids = split_frame_ids(Path(args.data), args.split)
+    if args.ray is not None:  # the same pipeline, mapped over the frames by Ray Data actors
+        if args.checkpoint:
+            raise ValueError("--ray runs a bundle (--model); --checkpoint runs in this process")
+        from yolo3d.ray_predict import predict_with_ray
+
+        run = predict_with_ray(args.ray, Path(args.data), ids, Path(args.out), model=args.model,
+                               provider=args.provider, precision=args.precision,
+                               score_threshold=args.score_threshold, replicas=args.replicas,
+                               cpus_per_replica=args.cpus_per_replica)
+        print(f"wrote {run.frames} result files to {args.out}")
+        return 0
+    if args.replicas is not None or args.cpus_per_replica is not None:
+        raise ValueError("--replicas and --cpus-per-replica size the actors of --ray")
     if args.checkpoint:  # the PyTorch model, as training validates it: on the camera's view
         from yolo3d.model.predict import checkpoint_detector
 
@@ -164,11 +177,33 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from yolo3d.server.serve import serve
-
     given = {k: getattr(args, k) for k in ("model", "host", "port", "workers", "provider",
                                            "precision", "threads") if getattr(args, k) is not None}
+    if args.ray is not None:  # the same app on Ray Serve: its replicas, its queue
+        from yolo3d.server.ray_serve import serve_on_ray
+
+        return serve_on_ray(given, args.ray, replicas=args.replicas,
+                            max_replicas=args.max_replicas,
+                            cpus_per_replica=args.cpus_per_replica)
+    if (args.replicas, args.max_replicas, args.cpus_per_replica) != (None, None, None):
+        raise ValueError("--replicas, --max-replicas and --cpus-per-replica size the Ray Serve "
+                         "deployment of --ray")
+    from yolo3d.server.serve import serve
+
     return serve(given)  # the command line over YOLO3D_* variables over defaults
+
+
+def _add_ray_arguments(p: argparse.ArgumentParser, what: str, replicas: str) -> None:
+    """--ray [ADDRESS], --replicas, --cpus-per-replica on subcommand parser `p`, `what` --ray
+    does and `replicas` the default of --replicas in their help -> None."""
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help=f"{what}: on a Ray started for this command (no ADDRESS), the one "
+                        "running here (auto) or a cluster's (HOST:PORT); pip install 'yolo3d[ray]'")
+    p.add_argument("--replicas", type=int, default=None,
+                   help=f"with --ray: copies of the model (default: {replicas})")
+    p.add_argument("--cpus-per-replica", type=int, default=None,
+                   help="with --ray: CPUs each replica holds, and its onnxruntime threads "
+                        "(default 1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -278,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, default=None,
                    help="default: the config's evaluation threshold (low, to trace the PR curve)")
     p.add_argument("--device", default=None, help="torch device, with --checkpoint")
+    _add_ray_arguments(p, "map the bundle over the frames with Ray Data",
+                       "as many as the cluster's CPUs hold")
     p.set_defaults(func=_predict)
 
     p = sub.add_parser("export", help="export a checkpoint as a model bundle (ONNX graphs + model.json)")
@@ -300,6 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--provider", default=None, help="auto (default), cuda, openvino or cpu")
     p.add_argument("--precision", default=None, help="auto (default), fp32, fp16, bf16 or int8")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per session")
+    _add_ray_arguments(p, "serve on Ray Serve, the same API", "1")
+    p.add_argument("--max-replicas", type=int, default=None,
+                   help="with --ray: autoscale between --replicas and this many")
     p.set_defaults(func=_serve)
 
     from yolo3d.client.command import add_parser as add_detect_parser
