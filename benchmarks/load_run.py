@@ -137,7 +137,10 @@ async def one_client(i: int, url: str, headers: dict, params: dict, frames: list
             t0 = time.perf_counter()
             try:
                 r = await c.post("/v1/detect", content=frame.body, params=params)
-                status, data = r.status_code, r.json() if r.content else {}
+                status = r.status_code
+                # Ray Serve's own refusal is text, not the service's JSON.
+                data = (r.json() if "json" in r.headers.get("content-type", "")
+                        else {"detail": r.text}) if r.content else {}
             except httpx.TimeoutException as e:
                 tally.failures.append(f"no answer within {args.timeout} s ({type(e).__name__})")
                 continue
@@ -156,7 +159,9 @@ async def one_client(i: int, url: str, headers: dict, params: dict, frames: list
             elif status == 503:
                 tally.lat503.append(ms)
                 retry = r.headers.get("retry-after", "")
-                if not retry.isdigit() or int(retry) < 1 or "busy" not in str(data.get("detail")):
+                said = str(data.get("detail"))
+                if not retry.isdigit() or int(retry) < 1 or not ("busy" in said
+                                                                 or "backpressure" in said):
                     tally.failures.append(f"503 without a proper Retry-After ({retry!r}) or "
                                           f"detail ({data!r})")
                 elif not args.no_backoff:
@@ -206,6 +211,8 @@ async def run(args: argparse.Namespace, url: str, pid: int | None, headers: dict
         samples.append((tally.answered, mb))
     async with httpx.AsyncClient(base_url=url, timeout=60, headers=headers) as c:
         after = (await c.get("/metrics")).text
+    if args.per_replica_metrics:  # Ray Serve: a scrape reaches one replica, not the total
+        return {"tally": tally, "wall": wall, "samples": samples}
     detect = {"endpoint": "/v1/detect"}
     server = {s: metric(after, "yolo3d_requests_total", **detect, status=s)
               - metric(before, "yolo3d_requests_total", **detect, status=s) for s in ("200", "503")}
@@ -268,6 +275,9 @@ def main() -> int:
     ap.add_argument("--max-queue", type=int, default=4,
                     help="of the server started here (default 4)")
     ap.add_argument("--retry-after", type=int, default=1, help="of the server started here")
+    ap.add_argument("--per-replica-metrics", action="store_true",
+                    help="with --url of a Ray Serve app: skip the check that /metrics agrees "
+                         "with the clients (each replica counts its own requests)")
     ap.add_argument("--workers", type=int, default=1,
                     help="worker processes of the server started here (RSS: all of them)")
     ap.add_argument("--threads", type=int, default=None,
