@@ -332,8 +332,10 @@ def _canonical_order(items: np.ndarray, voxel: np.ndarray, config: Config):
     The fast path sorts one uint64 per point: voxel key in the high bits, the hash's high bits
     in the middle, the point's position in the low bits (the payload that gives the order). Two
     distinct points of one voxel whose truncated hashes tie would then be ordered by position;
-    that is checked for, and such clouds (rare) take the exact path, which breaks ties by the
-    full hash and then by the point's bits, so the order never depends on the input order.
+    such ties are found and only those points are ordered again as the exact path orders them
+    (by the full hash, then by the point's bits), so the order never depends on the input
+    order. The exact path (a lexsort of every point) remains for keys too wide to leave
+    _MIN_HASH_BITS of hash.
     """
     m = len(voxel)
     key_bits = sum(_axis_bits(config))
@@ -354,13 +356,30 @@ def _canonical_order(items: np.ndarray, voxel: np.ndarray, config: Config):
         order = (key & np.uint64((1 << idx_bits) - 1)).view(np.int64)
         key >>= np.uint64(idx_bits)
         tie = np.flatnonzero(key[1:] == key[:-1])
-        if not len(tie) or _same_points(items, order[tie], order[tie + 1]):
-            key >>= np.uint64(hash_bits)
-            return order, key.view(np.int64)
-        h = _point_hash(items, config.seed)
+        if len(tie) and not _same_points(items, order[tie], order[tie + 1]):
+            _break_ties(items, order, key, tie, config.seed)
+        key >>= np.uint64(hash_bits)
+        return order, key.view(np.int64)
     words = items.view(np.uint64).reshape(-1, 2)
     order = np.lexsort((words[:, 1], words[:, 0], h, voxel))
     return order, voxel[order].astype(np.int64)
+
+
+def _break_ties(items: np.ndarray, order: np.ndarray, key: np.ndarray, tie: np.ndarray,
+                seed: int) -> None:
+    """Reorder, in place, the runs of `order` (M,) whose sort `key` (M,) (voxel | truncated
+    hash) ties at positions tie, tie + 1 by what the exact path sorts by after them: the full
+    hash, then the point's bits. Only the tied points are touched (a few, even in a 2M-point
+    cloud, where sorting all of them again took most of a second)."""
+    in_run = np.zeros(len(key), dtype=bool)
+    in_run[tie] = True
+    in_run[tie + 1] = True
+    pos = np.flatnonzero(in_run)
+    tied = order[pos]
+    words = items[tied].view(np.uint64).reshape(-1, 2)
+    # key[pos] is ascending and equal within a run: the runs keep their places.
+    perm = np.lexsort((words[:, 1], words[:, 0], _point_hash(items[tied], seed), key[pos]))
+    order[pos] = tied[perm]
 
 
 def _same_points(items: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:

@@ -341,7 +341,7 @@ def test_grids_too_large_for_the_packed_sort_key_take_the_exact_path():
 
 def test_hash_ties_between_distinct_points_do_not_leak_the_input_order(monkeypatch):
     # A hash with 2 values: ties everywhere, which the sort's payload (the position) would break
-    # by input order; the exact path must take over.
+    # by input order; the tied points are ordered again as the exact path orders them.
     real = vz._point_hash
 
     def poor(items, seed):
@@ -353,6 +353,8 @@ def test_hash_ties_between_distinct_points_do_not_leak_the_input_order(monkeypat
                            rng.uniform(-1, 1, 400), rng.uniform(0, 1, 400)]).astype(np.float32)
     a = voxelize(pts, small())
     assert_same(a, voxelize(pts[rng.permutation(400)], small()))
+    monkeypatch.setattr(vz, "_MIN_HASH_BITS", 65)  # every cloud on the exact path
+    assert_same(a, voxelize(pts, small()))
 
 
 def test_point_features_is_the_feature_step_of_voxelize():
