@@ -439,19 +439,21 @@ def _sensor_points(frame: recording.Frame, info: InputInfo | None,
     return points
 
 
+def _boxes(detections: list[Detection]) -> np.ndarray:
+    """An answer's detections -> boxes (M, 7) x, y, z, l, w, h, yaw float64."""
+    return np.array([[d.x, d.y, d.z, d.l, d.w, d.h, d.yaw] for d in detections],
+                    dtype=np.float64).reshape(-1, 7)
+
+
 def _scene_boxes(r: DetectResponse):
     """An answer's detections -> scene_log.SceneBoxes in the sensor's frame (the answer's boxes
     are in the model's; input.transform took the points there)."""
-    from yolo3d.scene_log import SceneBoxes
+    from yolo3d.scene_log import boxes_from_yaw
 
-    boxes = np.array([[d.x, d.y, d.z, d.l, d.w, d.h, d.yaw] for d in r.detections],
-                     dtype=np.float64).reshape(-1, 7)
     transform = r.input.transform if r.input is not None else None
-    centres, quaternions = sensor_frame.boxes_to_sensor(
-        boxes, np.array(transform) if transform is not None else None)
-    return SceneBoxes(centres, boxes[:, 3:6].copy(), quaternions,
-                      [d.cls for d in r.detections],
-                      np.array([d.score for d in r.detections], dtype=np.float64))
+    return boxes_from_yaw(_boxes(r.detections), [d.cls for d in r.detections],
+                          np.array([d.score for d in r.detections], dtype=np.float64),
+                          np.array(transform) if transform is not None else None)
 
 
 def _mcap_writer(path: Path, overwrite: bool):
@@ -539,8 +541,6 @@ def render_bev(points: np.ndarray, detections: list[Detection], out: Path,
     and heading tick in its class's colour, labels that do not overlap, a legend, a scale bar).
     ranges: the x/y/z ranges of the view ("x_range": (lo, hi), ...), the bulk of the cloud when
     None; theme "light" or "dark"."""
-    boxes = np.array([[d.x, d.y, d.z, d.l, d.w, d.h, d.yaw] for d in detections],
-                     dtype=np.float64).reshape(-1, 7)
-    return drawing.detections_picture(points, boxes, [d.cls for d in detections],
+    return drawing.detections_picture(points, _boxes(detections), [d.cls for d in detections],
                                       np.array([d.score for d in detections]), out,
                                       ranges=ranges, title=title, theme=theme)

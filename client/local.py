@@ -66,10 +66,9 @@ class LocalDetector:
 
     def model_info(self) -> dict:
         """What GET /v1/model answers about the bundle: name, preset, hash, runtime, manifest."""
-        p = self.pipeline
-        return {"name": p.bundle.name, "preset": p.config.preset, "hash": p.bundle.hash,
-                "runtime": p.runtime, "provider": p.provider, "precision": p.precision,
-                "classes": list(p.config.classes), "manifest": p.bundle.manifest}
+        from yolo3d.server.answer import model_summary
+
+        return model_summary(self.pipeline)
 
     def detect(self, points_or_path: PointsInput, *, calib: CalibInput | None = None,
                **options: Any) -> DetectResponse:
@@ -79,8 +78,8 @@ class LocalDetector:
         from pydantic import ValidationError
 
         from yolo3d.server.answer import build_response
-        from yolo3d.server.request import (DetectQuery, Upload, detect_options, input_transform,
-                                           parse_calib, read_points)
+        from yolo3d.server.request import (DetectQuery, Upload, describe_errors, detect_options,
+                                           input_transform, parse_calib, read_points)
         from yolo3d.server.service import ClientError
 
         options = dict(options)
@@ -90,10 +89,8 @@ class LocalDetector:
         try:
             query = DetectQuery.model_validate(params)
         except ValidationError as e:
-            raise LocalRequestError(422, "invalid request: " + "; ".join(
-                f"{'.'.join(str(x) for x in err['loc'])}: "
-                f"{'unknown parameter' if err['type'] == 'extra_forbidden' else err['msg']}"
-                for err in e.errors())) from None
+            raise LocalRequestError(422, "invalid request: " + describe_errors(e.errors())
+                                    ) from None
         pipeline = self.pipeline
         try:
             t0 = time.perf_counter()

@@ -1,6 +1,6 @@
-"""A pipeline's result -> the answer of POST /v1/detect (server.schemas.DetectResponse), built
-in one place for the HTTP route and for `yolo3d detect --model` (client/local.py), which gives
-the same answer without a server."""
+"""A pipeline's result -> the answer of POST /v1/detect (server.schemas.DetectResponse), and the
+model's part of GET /v1/model's, built in one place for the HTTP routes and for `yolo3d detect
+--model` (client/local.py), which gives the same answers without a server."""
 from __future__ import annotations
 
 import numpy as np
@@ -11,6 +11,15 @@ from yolo3d.server.request import CloudInput
 from yolo3d.server.schemas import (CameraBox, DetectResponse, Detection, InputInfo, ModelRef,
                                    PointCounts, Timings)
 from yolo3d.server.service import ClientError
+
+
+def model_summary(pipeline: Pipeline) -> dict:
+    """What GET /v1/model says of the model: name, preset, hash, runtime, provider, precision,
+    classes and the bundle's manifest (the route adds the service's limits)."""
+    return {"name": pipeline.bundle.name, "preset": pipeline.config.preset,
+            "hash": pipeline.bundle.hash, "runtime": pipeline.runtime,
+            "provider": pipeline.provider, "precision": pipeline.precision,
+            "classes": list(pipeline.config.classes), "manifest": pipeline.bundle.manifest}
 
 
 def build_response(result: PipelineResult, pipeline: Pipeline, corners: bool,

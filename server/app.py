@@ -36,6 +36,7 @@ from yolo3d.server import inference_protocol, routes
 from yolo3d.server.bundle import BundleError
 from yolo3d.server.metrics import Metrics
 from yolo3d.server.pipeline import Pipeline
+from yolo3d.server.request import describe_errors
 from yolo3d.server.service import ClientError, Gate, Service
 from yolo3d.server.settings import Settings
 
@@ -128,13 +129,9 @@ async def _client_error(request: Request, e: ClientError) -> JSONResponse:
 
 async def _invalid(request: Request, e: RequestValidationError) -> JSONResponse:
     """FastAPI's list of validation errors -> one sentence, `where: what; where: what`."""
-    parts = []
-    for err in e.errors():
-        where = ".".join(str(x) for x in err.get("loc", ()) if x != "query")
-        msg = "unknown parameter" if err.get("type") == "extra_forbidden" else err.get("msg")
-        parts.append(f"{where}: {msg}")
     request.app.state.service.metrics.reject("422")
-    return JSONResponse({"detail": "invalid request: " + "; ".join(parts)}, status_code=422)
+    return JSONResponse({"detail": "invalid request: " + describe_errors(e.errors())},
+                        status_code=422)
 
 
 async def _unexpected(request: Request, e: Exception) -> JSONResponse:

@@ -20,7 +20,8 @@ asks (`binary_data` per output, or `binary_data_output` for all). The request's 
 take /v1/detect's options by their names (score_threshold, nms_iou, classes, max_detections,
 reflectance_scale, sensor_height, extrinsic), checked by the same DetectQuery.
 
-Errors are the protocol's `{"error": "..."}`, with /v1's statuses: 400 for a request that is
+Errors are the protocol's `{"error": "..."}` (the app's ClientError handler answers /v2 so),
+with /v1's statuses: 400 for a request that is
 not one, 404 for another model, 413 for too many points, 422 for a bad option, 503 (and
 Retry-After) when busy or loading. The same admission gate and pipeline serve both APIs.
 """
@@ -28,7 +29,7 @@ from __future__ import annotations
 
 import struct
 import time
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Depends, Request
@@ -37,7 +38,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from yolo3d import pointcloud, sensor_frame
 from yolo3d.server.pipeline import Pipeline, PipelineResult
-from yolo3d.server.request import DetectQuery, detect_options, input_transform, read_body
+from yolo3d.server.request import (DetectQuery, describe_errors, detect_options,
+                                   input_transform, read_body)
 from yolo3d.server.schemas import API_VERSION
 from yolo3d.server.service import ClientError, ServiceDep, admit, ready_pipeline, require_key
 
@@ -131,18 +133,20 @@ v2 = APIRouter()
 v2_models = APIRouter(dependencies=[Depends(require_key)])
 
 
-def _error(e: ClientError, service) -> JSONResponse:
-    """A refusal in the protocol's shape, counted as /v1's are."""
-    service.metrics.reject(e.reason)
-    return JSONResponse({"error": e.detail}, status_code=e.status, headers=e.headers)
-
-
-def _model(name: str, version: str | None, pipeline: Pipeline) -> None:
+def model_pipeline(name: str, service: ServiceDep, version: str | None = None) -> Pipeline:
+    """The pipeline of the model a /v2/models path names (and its version, the bundle's hash):
+    503 before it is loaded, 404 for another. A refusal reaches the app's ClientError handler,
+    which answers /v2 in the protocol's shape ({"error": ...}) and counts it as /v1's."""
+    pipeline = ready_pipeline(service)
     if name != pipeline.bundle.name:
         raise ClientError(404, f"no model {name!r}: this server serves {pipeline.bundle.name!r}")
     if version is not None and version != pipeline.bundle.hash:
         raise ClientError(404, f"model {name!r} has no version {version!r}: its one version is "
                                f"{pipeline.bundle.hash!r}")
+    return pipeline
+
+
+ModelDep = Annotated[Pipeline, Depends(model_pipeline)]
 
 
 # ---- health and metadata ------------------------------------------------------------------
@@ -168,13 +172,8 @@ async def ready(service: ServiceDep):
 @v2_models.get("/v2/models/{name}", response_model=ModelMetadata, responses=ERRORS)
 @v2_models.get("/v2/models/{name}/versions/{version}", response_model=ModelMetadata,
                responses=ERRORS)
-async def model_metadata(name: str, service: ServiceDep, version: str | None = None):
+async def model_metadata(pipeline: ModelDep) -> ModelMetadata:
     """The model's tensors: `points` FP32 [-1, 4] in; boxes, scores, classes out."""
-    try:
-        pipeline = ready_pipeline(service)
-        _model(name, version, pipeline)
-    except ClientError as e:
-        return _error(e, service)
     return ModelMetadata(
         name=pipeline.bundle.name, versions=[pipeline.bundle.hash],
         platform=f"yolo3d_{pipeline.config.preset}_onnxruntime",
@@ -186,12 +185,8 @@ async def model_metadata(name: str, service: ServiceDep, version: str | None = N
 
 @v2_models.get("/v2/models/{name}/ready", responses=ERRORS)
 @v2_models.get("/v2/models/{name}/versions/{version}/ready", responses=ERRORS)
-async def model_ready(name: str, service: ServiceDep, version: str | None = None):
-    try:
-        _model(name, version, ready_pipeline(service))
-    except ClientError as e:
-        return _error(e, service)
-    return {"name": name, "ready": True}
+async def model_ready(pipeline: ModelDep) -> dict:
+    return {"name": pipeline.bundle.name, "ready": True}
 
 
 # ---- inference ----------------------------------------------------------------------------
@@ -199,30 +194,25 @@ async def model_ready(name: str, service: ServiceDep, version: str | None = None
 @v2_models.post("/v2/models/{name}/infer", response_model=InferenceResponse, responses=ERRORS)
 @v2_models.post("/v2/models/{name}/versions/{version}/infer", response_model=InferenceResponse,
                 responses=ERRORS)
-async def infer(name: str, request: Request, service: ServiceDep, version: str | None = None):
+async def infer(request: Request, service: ServiceDep, pipeline: ModelDep):
     """Detect objects in one point cloud, `points` FP32 [N, 4]."""
+    settings, gate = service.settings, service.gate
+    admit(service)
     try:
-        pipeline = ready_pipeline(service)
-        _model(name, version, pipeline)
-        settings, gate = service.settings, service.gate
-        admit(service)
-        try:
-            t0 = time.perf_counter()
-            body = await read_body(request, settings)
-            req, binary = parse_request(body, request.headers.get(HEADER_LENGTH))
-            wanted = requested_outputs(req)
-            query = _query(req.parameters)
-            options = detect_options(query, pipeline)
-            transform = input_transform(query, pipeline)
-            points = request_points(req, binary, settings.max_points)
-            pointcloud.scale_reflectance(points, query.reflectance_scale)
-            points = sensor_frame.apply_transform(points, transform)
-            parse_ms = (time.perf_counter() - t0) * 1e3
-            result = await gate.run(pipeline.run, points, options)
-        finally:
-            gate.leave()
-    except ClientError as e:
-        return _error(e, service)
+        t0 = time.perf_counter()
+        body = await read_body(request, settings)
+        req, binary = parse_request(body, request.headers.get(HEADER_LENGTH))
+        wanted = requested_outputs(req)
+        query = _query(req.parameters)
+        options = detect_options(query, pipeline)
+        transform = input_transform(query, pipeline)
+        points = request_points(req, binary, settings.max_points)
+        pointcloud.scale_reflectance(points, query.reflectance_scale)
+        points = sensor_frame.apply_transform(points, transform)
+        parse_ms = (time.perf_counter() - t0) * 1e3
+        result = await gate.run(pipeline.run, points, options)
+    finally:
+        gate.leave()
     timings = {"parse": parse_ms, **result.timings_ms, "total": (time.perf_counter() - t0) * 1e3}
     service.metrics.stage_times(timings)
     return response(req, wanted, result, pipeline)
@@ -273,9 +263,7 @@ def _query(parameters: dict[str, Any] | None) -> DetectQuery:
     try:
         return DetectQuery.model_validate(given)
     except ValidationError as e:
-        raise ClientError(422, "parameters: " + "; ".join(
-            f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors())
-                          ) from None
+        raise ClientError(422, "parameters: " + describe_errors(e.errors())) from None
 
 
 def request_points(req: InferenceRequest, binary: bytes, max_points: int) -> np.ndarray:

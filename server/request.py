@@ -94,6 +94,17 @@ class CloudInput:
     transform: np.ndarray | None
 
 
+def describe_errors(errors: list[dict]) -> str:
+    """pydantic's (or FastAPI's) validation errors -> one sentence, `where: what; where: what`
+    (the "query" of FastAPI's locations left out, an unknown name said as such)."""
+    parts = []
+    for err in errors:
+        where = ".".join(str(x) for x in err.get("loc", ()) if x != "query")
+        msg = "unknown parameter" if err.get("type") == "extra_forbidden" else err.get("msg")
+        parts.append(f"{where}: {msg}")
+    return "; ".join(parts)
+
+
 def detect_options(query: DetectQuery, pipeline: Pipeline) -> DetectOptions:
     """The query's thresholds and classes ('Car,Cyclist') as the pipeline's options, checked
     against the model before any upload is read: 422 for a class name it does not have."""

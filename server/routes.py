@@ -15,7 +15,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from yolo3d import pointcloud
-from yolo3d.server.answer import build_response
+from yolo3d.server.answer import build_response, model_summary
 from yolo3d.server.pipeline import Pipeline
 from yolo3d.server.request import (DetectQuery, detect_options, input_transform, parse_calib,
                                    read_points, read_upload)
@@ -74,15 +74,11 @@ async def model_info(service: ServiceDep,
                      pipeline: Annotated[Pipeline, Depends(ready_pipeline)]) -> dict:
     """The bundle's manifest, the runtime serving it and the service's limits."""
     settings = service.settings
-    return {"name": pipeline.bundle.name, "preset": pipeline.config.preset,
-            "hash": pipeline.bundle.hash, "runtime": pipeline.runtime,
-            "provider": pipeline.provider, "precision": pipeline.precision,
-            "classes": list(pipeline.config.classes),
+    return {**model_summary(pipeline),
             "limits": {"max_points": settings.max_points,
                        "max_body_bytes": settings.max_body_bytes,
                        "max_concurrent": settings.max_concurrent,
-                       "max_queue": settings.max_queue},
-            "manifest": pipeline.bundle.manifest}
+                       "max_queue": settings.max_queue}}
 
 
 @ops.get("/healthz")

@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from yolo3d import drawing
+from yolo3d import drawing, sensor_frame
 
 # Translucent so the points inside a box stay visible.
 BOX_ALPHA = 0.4
@@ -103,23 +103,25 @@ def _frozen_float64(value: Any, field: str) -> np.ndarray:
     return arr
 
 
-def boxes_from_yaw(boxes: np.ndarray, names: Sequence[str], scores: np.ndarray) -> SceneBoxes:
+def boxes_from_yaw(boxes: np.ndarray, names: Sequence[str], scores: np.ndarray,
+                   transform: np.ndarray | None = None) -> SceneBoxes:
     """Detector boxes (M, 7) x, y, z (centre), l, w, h, yaw (rad about +z, CCW from +x),
-    names (M,) and scores (M,) -> SceneBoxes with M boxes.
+    names (M,) and scores (M,) -> SceneBoxes with M boxes, in the frame the boxes are in, or,
+    with transform (4, 4) (sensor -> the boxes' frame, as the service applied it), back in the
+    sensor's frame (sensor_frame.boxes_to_sensor: there a box may be tilted).
 
-    The quaternion is (0, 0, sin(yaw/2), cos(yaw/2)), which turns the box's +x (its heading)
-    to (cos yaw, sin yaw, 0). An empty input (size 0) gives an empty SceneBoxes.
+    Without a transform the quaternion is (0, 0, sin(yaw/2), cos(yaw/2)) up to its sign, which
+    turns the box's +x (its heading) to (cos yaw, sin yaw, 0). An empty input (size 0) gives
+    an empty SceneBoxes.
     """
     arr = np.asarray(boxes, dtype=np.float64)
     if arr.size == 0:
         arr = arr.reshape(0, 7)
     if arr.ndim != 2 or arr.shape[1] != 7:
         raise ValueError(f"boxes must have shape (M, 7) x, y, z, l, w, h, yaw; got {arr.shape}")
-    half = arr[:, 6] / 2.0
-    zeros = np.zeros_like(half)
-    quaternions = np.stack([zeros, zeros, np.sin(half), np.cos(half)], axis=1)
+    centres, quaternions = sensor_frame.boxes_to_sensor(arr, transform)
     scores_arr = np.asarray(scores, dtype=np.float64).reshape(-1)
-    return SceneBoxes(arr[:, 0:3], arr[:, 3:6], quaternions, list(names), scores_arr)
+    return SceneBoxes(centres, arr[:, 3:6], quaternions, list(names), scores_arr)
 
 
 def class_rgb(name: str) -> tuple[float, float, float]:
