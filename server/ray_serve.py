@@ -115,7 +115,7 @@ def app_builder(args: dict[str, str]):
     args: the service's settings by field name (model, provider, precision, threads,
     max_concurrent, max_queue, retry_after_s, api_key, ...; YOLO3D_* variables fill the rest)
     and replicas, max_replicas, cpus_per_replica. ValueError, one line, for a bad value."""
-    from yolo3d.server.serve import _settings
+    from yolo3d.server.serve import settings_from
 
     args = dict(args)
     sizes = {}
@@ -126,7 +126,7 @@ def app_builder(args: dict[str, str]):
                 sizes[key] = int(value)
             except ValueError:
                 raise ValueError(f"{key} must be a whole number, got {value!r}") from None
-    return deployment(_settings(args), **sizes)
+    return deployment(settings_from(args), **sizes)
 
 
 def _check(settings: Settings) -> str:
@@ -148,9 +148,9 @@ def serve_on_ray(given: dict[str, object], address: str, replicas: int | None = 
     yolo3d.ray_cluster.connected takes it; replicas (default 1), max_replicas,
     cpus_per_replica (default 1) as deployment takes them. ValueError, one line, for anything
     wrong found before the deployment starts."""
-    from yolo3d.server.serve import _settings
+    from yolo3d.server.serve import settings_from
 
-    settings = _settings(given)
+    settings = settings_from(given)
     if settings.workers != 1:
         raise ValueError("--workers is uvicorn's; on Ray Serve, --replicas sets the copies")
     sizes = (1 if replicas is None else replicas, max_replicas,

@@ -29,7 +29,7 @@ def serve(given: dict[str, object]) -> int:
     """Serve until SIGTERM or SIGINT; -> the exit status. `given` holds the settings set on the
     command line (field name -> value), which win over YOLO3D_* variables and the defaults.
     ValueError, one line, for anything wrong that can be found before the port is bound."""
-    settings = _settings(given)
+    settings = settings_from(given)
     # Check the bundle before binding the port: a bad one is one clear line and exit 2.
     bundle = load_bundle(settings.model)
     resolve_runtime(settings.provider, settings.precision, bundle)  # cuda asked, none here: say so
@@ -108,7 +108,7 @@ def _metrics_dir(workers: int) -> Iterator[str | None]:
         shutil.rmtree(path, ignore_errors=True)
 
 
-def _settings(given: dict[str, object]) -> Settings:
+def settings_from(given: dict[str, object]) -> Settings:
     """Settings(**given), with pydantic's report of a bad value (several lines, a URL) made one
     line that names where the value came from: `--port: ...` or `YOLO3D_PORT: ...`."""
     try:
