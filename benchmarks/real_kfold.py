@@ -40,6 +40,12 @@ RECIPES: dict[str, dict] = {
     "height": {"database": True,
                "config": {"direction_bins": 2, "level_ground": True,
                           "train": {"gt_paste": [10, 8, 8], "z_shift": 0.1, "tilt": 0.02}}},
+    # Half of every batch synthetic (--synthetic), for 1.8x the steps: what kept the direction
+    # bins and the synthetic world from being forgotten in a fold-1 trial.
+    "mixed": {"database": True, "synthetic": True, "mix": [0.5, 0.5], "steps_per_epoch": 38,
+              "epochs": 12,
+              "config": {"direction_bins": 2, "level_ground": True,
+                         "train": {"gt_paste": [10, 8, 8], "z_shift": 0.1, "tilt": 0.02}}},
 }
 SHOWN = [("Car", "bbox"), ("Car", "bev"), ("Car", "3d"), ("Car", "aos"),
          ("Pedestrian", "bev"), ("Pedestrian", "3d"), ("Cyclist", "bev"), ("Cyclist", "3d")]
@@ -58,8 +64,12 @@ def fold_model(recipe: dict, fold: Path, out: Path, opts) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     log = out / "log.txt"
     args = [*YOLO3D, "train", "--data", opts.data, "--train-split", fold / "train.txt",
-            "--val-split", fold / "val.txt", "--epochs", opts.epochs, "--val-every", 1000,
+            "--val-data", opts.data, "--val-split", fold / "val.txt",
+            "--epochs", recipe.get("epochs", opts.epochs), "--val-every", 1000,
             "--seed", opts.seed, "--out", out, "--quiet"]
+    if recipe.get("synthetic"):  # a second source, its own train split, weighted by --mix
+        args += ["--data", opts.synthetic, "--train-split", "train",
+                 "--mix", *recipe["mix"], "--steps-per-epoch", recipe["steps_per_epoch"]]
     if recipe.get("init", True):
         args += ["--init", START]
     if recipe.get("database"):
@@ -134,7 +144,10 @@ def main() -> None:
     parser.add_argument("--folds", default="runs/folds3",
                         help="yolo3d split's output folder (fold0, fold1, ...)")
     parser.add_argument("--out", default="runs/kfold")
-    parser.add_argument("--epochs", type=int, default=8)
+    parser.add_argument("--epochs", type=int, default=8, help="for recipes that set none")
+    parser.add_argument("--synthetic", default="runs/synth300",
+                        help="synthetic frames for the recipes that mix them in (yolo3d synth "
+                             "--out runs/synth300 --frames 300 --seed 100 --val-fraction 0.1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--train-only", nargs="+", metavar="FOLD",
                         help="train just these folds (fold0 ...), to share a recipe between "
