@@ -1,6 +1,7 @@
 """PyTorch -> the two ONNX graphs the service runs.
 
     vfe.onnx    voxels (N, T, 7) float32, num_points (N,) int32  ->  features (N, C) float32
+                (and vfe.openvino.onnx, the same function in the ops OpenVINO reads)
     3dnet.onnx  features (N, C) float32, coords (N, 3) int32 (z, y, x) -> head (1, A*(8+K+D), H', W')
 
 N is a dynamic axis. The scatter into the bird's-eye view happens inside 3dnet.onnx, and in a
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import onnx
@@ -36,16 +38,28 @@ def _folded(layer) -> tuple[np.ndarray, np.ndarray]:
     return w.astype(np.float32), b.detach().numpy().astype(np.float32)
 
 
-def export_vfe(model: Yolo3D, path: Path) -> None:
+# How vfe.onnx takes the max over each voxel's points. onnxruntime's CPU EP runs ScatterND's
+# 'max' (whole rows) about 5x faster than ScatterElements' (element by element, with an index per
+# element); OpenVINO's ONNX reader refuses ScatterND with any reduction but 'none', and runs
+# ScatterElements' 'max' well. So the VFE is written twice, differing in that op alone.
+VOXEL_MAX_OPS = ("ScatterND", "ScatterElements")
+
+
+def export_vfe(model: Yolo3D, path: Path, voxel_max: str = "ScatterND") -> None:
     """The FLN as vfe.onnx, computed on the real points only.
 
     A voxel holds T slots and on a KITTI frame about 4 of `fast`'s 16 are real, so the graph
     first gathers the real points (NonZero of the slot mask) and runs every per-point layer on
-    them: a quarter of the rows of the padded tensor. Each max over a voxel's points is a
-    ScatterElements 'max' into a zero (N, width) map (the values are ReLU outputs, >= 0, and
-    every voxel has a point), and a VFE's pooled half reaches its points by a Gather. The
-    linear layers are BatchNorm-folded; the concatenation [point, pooled] is never built:
-    [x, p] @ W = x @ W_x + p @ W_p, the second term once per voxel (as networks.MaskedLinearBN)."""
+    them: a quarter of the rows of the padded tensor. A layer is one Gemm over the points,
+    relu(x @ W_x + (pooled @ W_p + b)[voxel]): BatchNorm folded into W and b, the concatenation
+    [point, pooled] never built ([x, p] @ W = x @ W_x + p @ W_p, the second term once per voxel
+    and gathered back to its points as the Gemm's C, so no separate Add runs over the points).
+    Each max over a voxel's points is a scatter with reduction 'max' into a zero (N, width) map
+    (the values are ReLU outputs, >= 0, and every voxel has a point): `voxel_max` picks the
+    op, ScatterND (rows; for onnxruntime's CPU and CUDA EPs) or ScatterElements (a flat
+    element index; for OpenVINO), see VOXEL_MAX_OPS."""
+    if voxel_max not in VOXEL_MAX_OPS:
+        raise ValueError(f"voxel_max must be one of {VOXEL_MAX_OPS}, got {voxel_max!r}")
     cfg = model.config
     fln = model.fln.eval()
     t = cfg.max_points_per_voxel
@@ -71,45 +85,68 @@ def export_vfe(model: Yolo3D, path: Path) -> None:
     ]
 
     def linear(name: str, x: str, layer, pooled: str | None) -> str:
+        """relu(x @ W + b) over the points, (P, in) -> (P, out); with pooled (N, in2), the
+        input is [x, pooled of the point's voxel]."""
         w, b = _folded(layer)
         if pooled is None:
             inits.extend([onnx.numpy_helper.from_array(w, f"{name}_w"),
                           onnx.numpy_helper.from_array(b, f"{name}_b")])
-            nodes.append(helper.make_node("MatMul", [x, f"{name}_w"], [f"{name}_xw"]))
+            nodes.append(helper.make_node("Gemm", [x, f"{name}_w", f"{name}_b"], [f"{name}_pre"]))
         else:
             k = w.shape[0] // 2  # input = [point half, pooled half], equal widths
             inits.extend([onnx.numpy_helper.from_array(w[:k], f"{name}_wx"),
                           onnx.numpy_helper.from_array(w[k:], f"{name}_wp"),
                           onnx.numpy_helper.from_array(b, f"{name}_b")])
             nodes.extend([
-                helper.make_node("MatMul", [x, f"{name}_wx"], [f"{name}_pt"]),  # (P, out)
-                helper.make_node("MatMul", [pooled, f"{name}_wp"], [f"{name}_vox"]),  # (N, out)
+                helper.make_node("Gemm", [pooled, f"{name}_wp", f"{name}_b"],
+                                 [f"{name}_vox"]),  # (N, out)
                 helper.make_node("Gather", [f"{name}_vox", "voxel_of"], [f"{name}_back"], axis=0),
-                helper.make_node("Add", [f"{name}_pt", f"{name}_back"], [f"{name}_xw"]),
+                helper.make_node("Gemm", [x, f"{name}_wx", f"{name}_back"], [f"{name}_pre"]),
             ])
-        nodes.extend([helper.make_node("Add", [f"{name}_xw", f"{name}_b"], [f"{name}_pre"]),
-                      helper.make_node("Relu", [f"{name}_pre"], [f"{name}_out"])])
+        nodes.append(helper.make_node("Relu", [f"{name}_pre"], [f"{name}_out"]))
         return f"{name}_out"
 
-    def max_per_voxel(name: str, x: str, width: int, out: str | None = None) -> str:
+    flat_index: dict[int, str] = {}  # ScatterElements: one element index per width
+
+    def max_per_voxel(name: str, x: str, width: int, out: str) -> str:
+        """x (P, width) >= 0 -> out (N, width), the max over each voxel's points."""
         inits.append(helper.make_tensor(f"{name}_width", TensorProto.INT64, [1], [width]))
         nodes.extend([
             helper.make_node("Concat", ["n1", f"{name}_width"], [f"{name}_shape"], axis=0),
             helper.make_node("ConstantOfShape", [f"{name}_shape"], [f"{name}_zeros"],
                              value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
-            helper.make_node("Shape", [x], [f"{name}_pshape"]),
-            helper.make_node("Expand", ["voxel_col", f"{name}_pshape"], [f"{name}_idx"]),
-            helper.make_node("ScatterElements", [f"{name}_zeros", f"{name}_idx", x],
-                             [out or f"{name}_max"], axis=0, reduction="max"),
         ])
-        return out or f"{name}_max"
+        if voxel_max == "ScatterND":
+            nodes.append(helper.make_node("ScatterND", [f"{name}_zeros", "voxel_col", x], [out],
+                                          reduction="max"))
+            return out
+        if width not in flat_index:  # element (p, j) goes to voxel_of[p] * width + j
+            inits.extend([helper.make_tensor(f"w{width}", TensorProto.INT64, [], [width]),
+                          onnx.numpy_helper.from_array(np.arange(width, dtype=np.int64)[None],
+                                                       f"columns{width}")])
+            nodes.extend([
+                helper.make_node("Mul", ["voxel_col", f"w{width}"], [f"row_start{width}"]),
+                helper.make_node("Add", [f"row_start{width}", f"columns{width}"],
+                                 [f"index2d{width}"]),
+                helper.make_node("Reshape", [f"index2d{width}", "flat"], [f"index{width}"]),
+            ])
+            flat_index[width] = f"index{width}"
+        nodes.extend([
+            helper.make_node("Reshape", [f"{name}_zeros", "flat"], [f"{name}_zeros1"]),
+            helper.make_node("Reshape", [x, "flat"], [f"{name}_x1"]),
+            helper.make_node("ScatterElements", [f"{name}_zeros1", flat_index[width],
+                                                 f"{name}_x1"], [f"{name}_max1"], axis=0,
+                             reduction="max"),
+            helper.make_node("Reshape", [f"{name}_max1", f"{name}_shape"], [out]),
+        ])
+        return out
 
     x, pooled = "x0", None
     for i, vfe in enumerate(fln.vfes):
         x = linear(f"vfe{i}", x, vfe.fc, pooled)
-        pooled = max_per_voxel(f"vfe{i}", x, vfe.fc.linear.out_features)
+        pooled = max_per_voxel(f"vfe{i}", x, vfe.fc.linear.out_features, f"vfe{i}_max")
     x = linear("fc", x, fln.fc, pooled)
-    max_per_voxel("fc", x, cfg.fln_out, out="features")
+    max_per_voxel("fc", x, cfg.fln_out, "features")
     for i, node in enumerate(nodes):
         node.name = f"vfe/{i:02d}_{node.op_type}"
     graph = helper.make_graph(
@@ -275,18 +312,29 @@ def export_3dnet(model: Yolo3D, path: Path) -> None:
     onnx.save(_sparse_first_conv(onnx.load_from_string(buffer.getvalue()), cfg), str(path))
 
 
-def export_graphs(model: Yolo3D, out_dir: Path) -> tuple[Path, Path]:
-    """Write vfe.onnx and 3dnet.onnx into out_dir, check them fully; -> their paths."""
+class ExportedGraphs(NamedTuple):
+    """The files export_graphs wrote: the two graphs, and the VFE again for OpenVINO."""
+
+    vfe: Path
+    net: Path
+    vfe_openvino: Path
+
+
+def export_graphs(model: Yolo3D, out_dir: Path) -> ExportedGraphs:
+    """Write vfe.onnx, vfe.openvino.onnx (the same function, its per-voxel max in the op
+    OpenVINO reads: VOXEL_MAX_OPS) and 3dnet.onnx into out_dir, check them fully."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = model.eval()
-    vfe, net = out_dir / "vfe.onnx", out_dir / "3dnet.onnx"
+    files = ExportedGraphs(out_dir / "vfe.onnx", out_dir / "3dnet.onnx",
+                           out_dir / "vfe.openvino.onnx")
     with torch.no_grad(), warnings.catch_warnings():
         # The TorchScript exporter is deprecated since torch 2.9 but is the one that exports
         # these graphs with a dynamic N; its notice would bury the command's own output.
         warnings.filterwarnings("ignore", category=DeprecationWarning)
-        export_vfe(model, vfe)
-        export_3dnet(model, net)
-    for p in (vfe, net):
+        export_vfe(model, files.vfe, voxel_max="ScatterND")
+        export_vfe(model, files.vfe_openvino, voxel_max="ScatterElements")
+        export_3dnet(model, files.net)
+    for p in files:
         onnx.checker.check_model(str(p), full_check=True)
-    return vfe, net
+    return files

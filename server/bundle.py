@@ -52,10 +52,13 @@ class Bundle:
     def precisions(self) -> tuple[str, ...]:
         return tuple(self.manifest["graphs"])
 
-    def graph(self, precision: str, graph: str) -> Path:
-        """Path of `graph` ("vfe" or "3dnet") in the `precision` variant."""
+    def graph(self, precision: str, graph: str, provider: str | None = None) -> Path:
+        """Path of `graph` ("vfe" or "3dnet") in the `precision` variant, or of its alternative
+        for `provider` where the manifest lists one (the fp32 VFE has one for "openvino",
+        whose reader lacks an op the other runtimes run fastest: onnx_export.VOXEL_MAX_OPS)."""
         try:
-            return self.path / self.manifest["graphs"][precision][graph]["file"]
+            entry = self.manifest["graphs"][precision][graph]
+            return self.path / entry.get(provider, entry)["file"]
         except KeyError:
             raise BundleError(f"bundle {self.path} has no {precision} {graph} graph; it has "
                               f"{', '.join(self.precisions)}") from None
@@ -87,18 +90,28 @@ def load_bundle(path: Path | str | None = None) -> Bundle:
         raise BundleError(f"{manifest_path}: no fp32 graphs listed")
     for precision, entry in graphs.items():
         for graph in GRAPHS:
-            try:
-                file, want = entry[graph]["file"], entry[graph]["sha256"]
-            except (KeyError, TypeError):
-                raise BundleError(f"{manifest_path}: the {precision} variant lacks its {graph} "
-                                  "graph or its sha256") from None
-            target = path / file
-            if Path(file).name != file or not target.is_file():
-                raise BundleError(f"model bundle {path}: {precision} {graph} graph {file!r} is "
-                                  "missing")
-            got = sha256(target)
-            if got != want:
-                raise BundleError(f"model bundle {path}: {file} does not match its manifest "
-                                  f"(sha256 {got[:12]}..., manifest says {want[:12]}...): the file "
-                                  "was changed or damaged after export; re-export the bundle")
+            listed = entry.get(graph) if isinstance(entry, dict) else None
+            _check_graph_file(path, manifest_path, precision, graph, listed)
+            # and the alternatives some runtimes take in its place ({"openvino": {file, sha256}})
+            for runtime, alternative in listed.items():
+                if isinstance(alternative, dict):
+                    _check_graph_file(path, manifest_path, precision, f"{graph} ({runtime})",
+                                      alternative)
     return Bundle(path, manifest, config, hashlib.sha256(raw).hexdigest())
+
+
+def _check_graph_file(path: Path, manifest_path: Path, precision: str, label: str, item) -> None:
+    """A manifest's graph entry {"file", "sha256"}: the file is in the folder, with that hash."""
+    try:
+        file, want = item["file"], item["sha256"]
+    except (KeyError, TypeError):
+        raise BundleError(f"{manifest_path}: the {precision} variant lacks its {label} graph or "
+                          "its sha256") from None
+    target = path / file
+    if not isinstance(file, str) or Path(file).name != file or not target.is_file():
+        raise BundleError(f"model bundle {path}: {precision} {label} graph {file!r} is missing")
+    got = sha256(target)
+    if got != want:
+        raise BundleError(f"model bundle {path}: {file} does not match its manifest "
+                          f"(sha256 {got[:12]}..., manifest says {want[:12]}...): the file "
+                          "was changed or damaged after export; re-export the bundle")

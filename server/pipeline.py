@@ -167,7 +167,7 @@ class Pipeline:
 
     def _open(self, provider: str, precision: str, threads: int | None) -> None:
         graph_precision = "fp32" if precision == "bf16" else precision
-        files = {g: self.bundle.graph(graph_precision, g) for g in ("vfe", "3dnet")}
+        files = {g: self.bundle.graph(graph_precision, g, provider) for g in ("vfe", "3dnet")}
         vfe = _session(files["vfe"], provider, precision, threads)
         net = _session(files["3dnet"], provider, precision, threads)
         self.provider, self.precision, self.graph_files = provider, precision, files

@@ -32,13 +32,16 @@ def exported(kitti_root, tmp_path_factory):
     for pts in clouds:  # train-mode passes move BatchNorm's statistics off their defaults
         _torch_head(model, voxelize(pts, cfg))
     model.eval()
-    vfe, net = export_graphs(model, tmp_path_factory.mktemp("bundle"))
-    sessions = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (vfe, net)]
-    return model, cfg, clouds, (vfe, net), sessions
+    vfe, net, vfe_openvino = export_graphs(model, tmp_path_factory.mktemp("bundle"))
+    sessions = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
+                for p in (vfe, net, vfe_openvino)]
+    return model, cfg, clouds, (vfe, net, vfe_openvino), sessions
 
 
-def _ort_head(sessions, v):
-    features = sessions[0].run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
+def _ort_head(sessions, v, vfe=0):
+    """The head through vfe.onnx (vfe=0) or vfe.openvino.onnx (vfe=2) and 3dnet.onnx."""
+    features = sessions[vfe].run(None, {"voxels": v.point_features,
+                                        "num_points": v.num_points})[0]
     return sessions[1].run(None, {"features": features, "coords": v.coords})[0]
 
 
@@ -53,6 +56,35 @@ def test_graphs_are_plain_onnx(exported):
     assert paths[1].stat().st_size < 3_000_000
     ops = {n.op_type for n in onnx.load(str(paths[1])).graph.node}
     assert {"ConstantOfShape", "ScatterND"} <= ops
+
+
+def _reductions(path) -> set[tuple[str, str]]:
+    """(op, reduction) of every scatter in a graph."""
+    return {(n.op_type, next((onnx.helper.get_attribute_value(a).decode() for a in n.attribute
+                              if a.name == "reduction"), "none"))
+            for n in onnx.load(str(path)).graph.node if n.op_type.startswith("Scatter")}
+
+
+def test_each_vfe_takes_its_max_in_the_op_its_runtime_runs(exported):
+    *_, (vfe, net, vfe_openvino), _ = exported
+    # onnxruntime's CPU EP: row-wise ScatterND max, ~5x faster than ScatterElements' (docs)
+    assert _reductions(vfe) == {("ScatterND", "max")}
+    # OpenVINO's ONNX reader refuses ScatterND with any reduction but 'none'
+    assert _reductions(vfe_openvino) == {("ScatterElements", "max")}
+    assert all(r == "none" for op, r in _reductions(net) if op == "ScatterND")
+
+
+def test_both_vfe_graphs_compute_the_torch_features(exported):
+    model, cfg, clouds, _, sessions = exported
+    for pts in clouds:
+        v = voxelize(pts, cfg)
+        with torch.no_grad():
+            ref = model.fln(torch.from_numpy(v.point_features),
+                            torch.from_numpy(v.num_points.astype(np.int64))).numpy()
+        for sess in (sessions[0], sessions[2]):
+            out = sess.run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
+            assert out.shape == ref.shape == (len(v.coords), cfg.fln_out)
+            np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
 
 
 def test_head_parity_on_real_frames(exported):
@@ -78,7 +110,8 @@ def test_edge_sizes(exported, n):
     else:
         v = type(v)(v.point_features[:n], v.num_points[:n], v.coords[:n], v.points_received,
                     v.points_nonfinite, v.points_kept, v.voxels_before_cap)
-    out = _ort_head(sessions, v)
     ref = _torch_head(model, v)
-    assert out.shape == (1, cfg.head_channels, *cfg.output_grid) and np.isfinite(out).all()
-    assert np.allclose(out, ref, rtol=1e-4, atol=1e-4)
+    for vfe in (0, 2):
+        out = _ort_head(sessions, v, vfe)
+        assert out.shape == (1, cfg.head_channels, *cfg.output_grid) and np.isfinite(out).all()
+        assert np.allclose(out, ref, rtol=1e-4, atol=1e-4)
