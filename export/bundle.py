@@ -92,11 +92,10 @@ def _sort_nodes(graph: onnx.GraphProto) -> None:
 def calibration_inputs(vfe_path: Path, data: Path, config: Config, frames: int) -> list[dict]:
     """3dnet.onnx inputs of `frames` frames of a KITTI-layout root (its train split, else all
     velodyne files), featurised by the fp32 VFE."""
-    import onnxruntime as ort
-
     from yolo3d.model import kitti
     from yolo3d.model.ground import level_points
     from yolo3d.model.voxelize import voxelize
+    from yolo3d.server.pipeline import graph_session
 
     data = Path(data)
     split = data / "ImageSets" / "train.txt"
@@ -105,7 +104,7 @@ def calibration_inputs(vfe_path: Path, data: Path, config: Config, frames: int) 
     if not ids:
         raise FileNotFoundError(f"no frames for int8 calibration in {data}")
     ids = ids[:: max(1, len(ids) // frames)][:frames]
-    vfe = ort.InferenceSession(str(vfe_path), providers=["CPUExecutionProvider"])
+    vfe = graph_session(vfe_path, "vfe")
     feeds = []
     for fid in ids:
         points = kitti.read_velodyne(kitti.FramePaths(data, fid).velodyne)

@@ -26,7 +26,7 @@ import numpy as np
 from yolo3d.model import kitti
 from yolo3d.model.coding import decode_candidates, make_anchors
 from yolo3d.model.config import Config
-from yolo3d.model.ground import level_points, restore_boxes
+from yolo3d.model.ground import Plane, level_points, restore_boxes
 from yolo3d.model.nms import Detections, select_detections
 from yolo3d.model.results import detections_to_labels
 from yolo3d.model.voxelize import Voxels, voxelize
@@ -58,6 +58,16 @@ class DetectOptions:
     nms_iou: float
     classes: np.ndarray | None
     max_detections: int | None
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """A cloud ready for the graphs (Pipeline.prepare): its voxels, the road plane it was
+    levelled by (the flat road when config.level_ground is off) and the time it took."""
+
+    voxels: Voxels
+    plane: Plane
+    voxelize_ms: float
 
 
 @dataclass
@@ -115,14 +125,26 @@ def resolve_runtime(provider: str, precision: str, bundle: Bundle,
     return runtime_candidates(provider, precision, bundle, available)[0]
 
 
-def _session(path, provider: str, precision: str, threads: int | None):
+def graph_session(path, graph: str, provider: str = "cpu", precision: str = "fp32",
+                  threads: int | None = None):
+    """An onnxruntime session of one of a bundle's graphs ("vfe" or "3dnet") on `provider`
+    (threads: intra-op threads, None = onnxruntime's default, all cores).
+
+    The VFE's onnxruntime kernels always run on one thread: its per-voxel max is a ScatterND
+    'max', which onnxruntime's CPU kernel splits between threads with no guard on the rows it
+    reduces into, so two threads would now and then lose a point of a voxel cut by their
+    split (seen: a score off by 3e-4); and its small ops ran slower on two threads than on
+    one (docs/performance.md). OpenVINO keeps `threads`: its graph reduces in ScatterElements
+    over a flat index, which it does not split."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.log_severity_level = 3  # onnxruntime's own warnings would go to stderr for every session
-    if threads:
+    if graph == "vfe":
+        so.intra_op_num_threads = 1
+    elif threads:
         so.intra_op_num_threads = threads
     if provider == "openvino":
         options = {"device_type": "CPU"}
@@ -168,8 +190,8 @@ class Pipeline:
     def _open(self, provider: str, precision: str, threads: int | None) -> None:
         graph_precision = "fp32" if precision == "bf16" else precision
         files = {g: self.bundle.graph(graph_precision, g, provider) for g in ("vfe", "3dnet")}
-        vfe = _session(files["vfe"], provider, precision, threads)
-        net = _session(files["3dnet"], provider, precision, threads)
+        vfe = graph_session(files["vfe"], "vfe", provider, precision, threads)
+        net = graph_session(files["3dnet"], "3dnet", provider, precision, threads)
         self.provider, self.precision, self.graph_files = provider, precision, files
         self._vfe, self._net = vfe, net
 
@@ -243,14 +265,28 @@ class Pipeline:
             image_size: tuple[int, int] = kitti.DEFAULT_IMAGE_SIZE) -> PipelineResult:
         """points (N, >=4) float32 -> PipelineResult, as detect does, with options that
         Pipeline.options resolved."""
-        cfg = self.config
+        return self.finish(self.prepare(points), options, calib, image_size)
+
+    def prepare(self, points: np.ndarray) -> Prepared:
+        """The NumPy steps before the graphs: points (N, >=4) float32 -> Prepared (levelled to
+        the road where config.level_ground says so, voxelized). Apart from `finish` so that the
+        service can prepare one request while another one's graphs run."""
         t0 = time.perf_counter()
-        points, plane = level_points(points, cfg)  # config.level_ground: timed as voxelize
-        vox = voxelize(points, cfg)
+        points, plane = level_points(points, self.config)  # timed as voxelize
+        vox = voxelize(points, self.config)
+        return Prepared(vox, plane, (time.perf_counter() - t0) * 1e3)
+
+    def finish(self, prepared: Prepared, options: DetectOptions,
+               calib: kitti.Calib | None = None,
+               image_size: tuple[int, int] = kitti.DEFAULT_IMAGE_SIZE) -> PipelineResult:
+        """The graphs, decoding, NMS and the camera frame of a prepared cloud -> PipelineResult;
+        timings_ms["total"] counts prepare's time and this one's, not a wait between them."""
+        cfg = self.config
+        vox = prepared.voxels
         t1 = time.perf_counter()
         if len(vox.coords) == 0:  # nothing in range: no boxes, by definition, and no graph run
             det = Detections(np.zeros((0, 7)), np.zeros(0), np.zeros(0, dtype=np.int64))
-            ms = {"voxelize": (t1 - t0) * 1e3, "vfe": 0.0, "3dnet": 0.0, "decode_nms": 0.0}
+            ms = {"vfe": 0.0, "3dnet": 0.0, "decode_nms": 0.0}
         else:
             features = self._features(vox)
             t2 = time.perf_counter()
@@ -261,11 +297,13 @@ class Pipeline:
             det = select_detections(boxes, objectness, probs, options.score_threshold,
                                     options.nms_iou, max_detections=options.max_detections,
                                     classes=options.classes)
-            det.boxes = restore_boxes(det.boxes, plane, cfg)
+            det.boxes = restore_boxes(det.boxes, prepared.plane, cfg)
             t4 = time.perf_counter()
-            ms = {k: float(v) for k, v in zip(STAGES, np.diff([t0, t1, t2, t3, t4]) * 1e3)}
+            ms = {k: float(v) for k, v in zip(STAGES[1:], np.diff([t1, t2, t3, t4]) * 1e3)}
         labels = None if calib is None else detections_to_labels(det, cfg, calib, image_size)
-        return PipelineResult(det, vox, {**ms, "total": (time.perf_counter() - t0) * 1e3}, labels)
+        total = prepared.voxelize_ms + (time.perf_counter() - t1) * 1e3
+        return PipelineResult(det, vox, {"voxelize": prepared.voxelize_ms, **ms, "total": total},
+                              labels)
 
     def _features(self, vox: Voxels) -> np.ndarray:
         """vfe.onnx: point features (V, T, 7) + num_points (V,) -> voxel features (V, C)."""

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import pytest
 import torch
 
@@ -13,6 +12,7 @@ from yolo3d.model import kitti
 from yolo3d.model.config import get_config
 from yolo3d.model.networks import Yolo3D, with_batch_index
 from yolo3d.model.voxelize import voxelize
+from yolo3d.server.pipeline import graph_session
 
 
 def _torch_head(model, v):
@@ -33,8 +33,8 @@ def exported(kitti_root, tmp_path_factory):
         _torch_head(model, voxelize(pts, cfg))
     model.eval()
     vfe, net, vfe_openvino = export_graphs(model, tmp_path_factory.mktemp("bundle"))
-    sessions = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
-                for p in (vfe, net, vfe_openvino)]
+    sessions = [graph_session(p, g) for p, g in ((vfe, "vfe"), (net, "3dnet"),
+                                                  (vfe_openvino, "vfe"))]
     return model, cfg, clouds, (vfe, net, vfe_openvino), sessions
 
 

@@ -74,6 +74,29 @@ def test_options(pipeline, cloud):
             pipeline.detect(cloud, **bad)
 
 
+def test_the_vfe_runs_on_one_thread_whatever_was_asked(cloud):
+    # Its ScatterND 'max' is split between threads with no guard on the rows it reduces into
+    # (onnxruntime's CPU kernel): on one thread it cannot lose a point; 3dnet gets what was asked.
+    two = Pipeline(provider="cpu", precision="fp32", threads=2)
+    assert two._vfe.get_session_options().intra_op_num_threads == 1
+    assert two._net.get_session_options().intra_op_num_threads == 2
+    first = two.detect(cloud).detections
+    for _ in range(3):  # and so the same cloud gives the same bits, run after run
+        again = two.detect(cloud).detections
+        np.testing.assert_array_equal(again.boxes, first.boxes)
+        np.testing.assert_array_equal(again.scores, first.scores)
+
+
+def test_prepare_then_finish_is_run(pipeline, cloud):
+    options = pipeline.options()
+    prepared = pipeline.prepare(cloud)
+    a, b = pipeline.finish(prepared, options), pipeline.run(cloud, options)
+    np.testing.assert_array_equal(a.detections.boxes, b.detections.boxes)
+    np.testing.assert_array_equal(a.detections.scores, b.detections.scores)
+    assert a.timings_ms["voxelize"] == prepared.voxelize_ms
+    assert a.timings_ms["total"] >= sum(a.timings_ms[s] for s in ("voxelize", "vfe", "3dnet"))
+
+
 def test_same_cloud_same_boxes_in_any_order(pipeline, cloud):
     a = pipeline.detect(cloud).detections
     b = pipeline.detect(cloud[np.random.default_rng(0).permutation(len(cloud))]).detections
