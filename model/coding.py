@@ -140,22 +140,44 @@ def decode_head(head: np.ndarray, anchors: np.ndarray, config: Config):
     return _boxes(x, anchors, config), objectness, probs
 
 
+def _objectness_cut(score_threshold: float) -> float:
+    """A logit below which no predictor can score `score_threshold`: its score is objectness
+    x a probability <= objectness, so it needs sigmoid(logit) >= score_threshold. A little
+    below the exact logit, so that float rounding can only let more through, never fewer
+    (what passes is tested exactly after)."""
+    if score_threshold <= 0.0:
+        return -np.inf
+    if score_threshold >= 1.0:
+        return 30.0  # sigmoid rounds to 1.0 in float64 only past about 36.7
+    return float(np.log(score_threshold / (1.0 - score_threshold))) - 1e-3
+
+
 def decode_candidates(head: np.ndarray, anchors: np.ndarray, config: Config,
                       score_threshold: float):
     """As decode_head, but only for the predictors that can pass `score_threshold`
     (objectness x best class probability): -> (boxes (M, 7), objectness (M,), probs (M, K)).
     The server and training-time validation decode with this.
 
-    Serving needs the boxes of a few dozen predictors out of thousands; scoring first and
-    decoding the survivors skips the exp/log work of the rest. The same values as decode_head
-    for those predictors."""
-    x = _per_anchor(head, config).reshape(-1, config.anchor_channels)
+    Serving needs the boxes of a few dozen predictors out of thousands. The objectness logits
+    (one plane per anchor) are compared with a cut first, in the head's own float32 and
+    layout; only the predictors above it are read out, widened to float64, scored exactly,
+    and the survivors decoded. The same values and order (make_anchors' (H, W, A)) as
+    decode_head for those predictors, without turning the whole head (an A*(8+K+D) x H x W
+    float32 map) into float64 rows first."""
+    a, c = config.num_anchors_per_cell, config.anchor_channels
+    _, h, w = head.shape
+    planes = np.asarray(head).reshape(a, c, h, w)
+    anchor_of, row, col = np.nonzero(planes[:, BOX_CODE] >= _objectness_cut(score_threshold))
+    index = (row * w + col) * a + anchor_of  # the predictor's place in make_anchors' order
+    order = np.argsort(index, kind="stable")
+    anchor_of, row, col, index = anchor_of[order], row[order], col[order], index[order]
+    x = planes[anchor_of, :, row, col].astype(np.float64)  # (M', 8+K+D)
     objectness, probs = _confidences(x, config)
-    keep = np.flatnonzero(objectness * probs.max(axis=1) >= score_threshold)
+    passing = np.flatnonzero(objectness * probs.max(axis=1) >= score_threshold)
     with np.errstate(over="ignore", invalid="ignore"):
-        boxes = _boxes(x[keep], anchors.reshape(-1, 7)[keep], config)
+        boxes = _boxes(x[passing], anchors.reshape(-1, 7)[index[passing]], config)
     # A head driven out of range (a cloud whose reflectance is far outside 0..1) can decode
     # to NaN or to a size past float32: that is no box, not a null in the answer.
     finite = np.isfinite(boxes.astype(np.float32)).all(axis=1)
-    boxes, keep = boxes[finite], keep[finite]
-    return boxes, objectness[keep], probs[keep]
+    keep = passing[finite]
+    return boxes[finite], objectness[keep], probs[keep]

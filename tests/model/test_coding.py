@@ -61,20 +61,29 @@ def test_yaw_wrapping():
         assert coding.encode(b, a)[6] == pytest.approx(expect)
 
 
-def test_decode_candidates_equals_decode_head_above_the_threshold():
-    cfg = get_config("fast")
+@pytest.mark.parametrize("direction_bins", [0, 2])
+def test_decode_candidates_equals_decode_head_above_the_threshold(direction_bins):
+    # decode_candidates cuts on the objectness logits before it reads anything else out; the
+    # predictors it keeps, their order and every bit of their values are decode_head's.
+    cfg = get_config("fast", direction_bins=direction_bins)
     anchors = coding.make_anchors(cfg)
     rng = np.random.default_rng(3)
-    head = rng.normal(0, 1.5, (cfg.head_channels, *cfg.output_grid)).astype(np.float32)
-    boxes, obj, probs = coding.decode_head(head, anchors, cfg)
-    score = (obj * probs.max(axis=-1)).reshape(-1)
-    for thr in (0.0, 0.3, 0.6, 1.1):
-        b, o, p = coding.decode_candidates(head, anchors, cfg, thr)
-        want = score >= thr
-        assert len(b) == want.sum()
-        np.testing.assert_allclose(b, boxes.reshape(-1, 7)[want], rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(o, obj.reshape(-1)[want], rtol=1e-6)
-        np.testing.assert_allclose(p, probs.reshape(-1, len(cfg.classes))[want], rtol=1e-6)
+    for spread in (1.5, 12.0):
+        head = rng.normal(0, spread, (cfg.head_channels, *cfg.output_grid)).astype(np.float32)
+        # and a few that score exactly 1.0: objectness logits past where sigmoid rounds to 1
+        per = head.reshape(cfg.num_anchors_per_cell, cfg.anchor_channels, *cfg.output_grid)
+        per[2, 7, 5, :4] = 40.0
+        per[2, 8:8 + len(cfg.classes), 5, :4] = np.array([60.0, 0.0, 0.0])[:, None]
+        boxes, obj, probs = coding.decode_head(head, anchors, cfg)
+        score = (obj * probs.max(axis=-1)).reshape(-1)
+        for thr in (0.0, 0.3, 0.6, 0.999, 1.0, 1.1):
+            b, o, p = coding.decode_candidates(head, anchors, cfg, thr)
+            want = score >= thr
+            assert len(b) == want.sum()
+            np.testing.assert_array_equal(b, boxes.reshape(-1, 7)[want])
+            np.testing.assert_array_equal(o, obj.reshape(-1)[want])
+            np.testing.assert_array_equal(p, probs.reshape(-1, len(cfg.classes))[want])
+        assert len(coding.decode_candidates(head, anchors, cfg, 1.0)[0]) == 4
 
 
 def test_a_head_out_of_range_decodes_no_infinite_box():
