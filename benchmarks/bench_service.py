@@ -15,7 +15,8 @@ Each request POSTs the frame's .bin as application/octet-stream, the way a clien
   `server.pipeline.Pipeline` in-process on the server's runtime (median vfe + 3dnet), half of
   the rounds before the HTTP runs and half after.
 - Service overhead = (end-to-end p50 - bare graphs) / end-to-end p50; the target for the fast
-  preset is < 15 %.
+  preset is < 15 %. And the served time against the 3dnet graph's own (end-to-end p50 / bare
+  3dnet): what is left around the one stage that is near this CPU's peak (goal <= 1.4).
 
 The load average is printed at the start and the end: the numbers mean little on a busy machine.
 """
@@ -170,6 +171,9 @@ def main() -> None:
           f"3dnet {np.median([b['3dnet'] for b in bare]):.1f}); whole in-process pipeline "
           f"{np.median([b['total'] for b in bare]):.1f} ms")
     print(f"end-to-end p50, sequential over HTTP: {e2e:.1f} ms")
+    net = float(np.median([b["3dnet"] for b in bare]))
+    print(f"served / 3dnet graph (end-to-end p50 / bare 3dnet median): {e2e / net:.2f} "
+          f"(issue 18's goal: at most 1.4)")
     print(f"service overhead (end-to-end - bare graphs) / end-to-end: {100 * overhead:.1f} % "
           f"(target < 15 % for the fast preset: {'met' if overhead < 0.15 else 'NOT met'})")
     print(f"sequential: {len(seq['latency']) / seq['wall']:.2f} frames per second "

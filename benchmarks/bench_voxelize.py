@@ -1,6 +1,7 @@
-"""Benchmark: the NumPy voxelizer against spconv's C++ PointToVoxel, on the real KITTI frames.
+"""Benchmark: the NumPy voxelizer against spconv's C++ PointToVoxel and a numba one, on KITTI.
 
     /work/bench-venv/bin/python benchmarks/bench_voxelize.py            # with spconv
+    /work/numba_env/bin/python benchmarks/bench_voxelize.py             # with numba
     .venv/bin/python benchmarks/bench_voxelize.py                       # NumPy and floor only
 
 For each preset and frame, in interleaved order (the variants of one round run back to back, in
@@ -9,6 +10,10 @@ an order that rotates from round to round), it times:
 - spconv:  spconv.pytorch.utils.PointToVoxel on CPU (crop, group, first T points per voxel,
            4 raw features), then model.voxelize.point_features on its output, so both columns
            produce the same (V, T, 7) features. Its two parts are also reported apart.
+- numba:   benchmarks/numba_voxelizer.py, a compiled SECOND-style single pass over the points
+           (crop, dense voxel -> slot grid, first T points per voxel in input order, first
+           max_voxels voxels to appear), then model.voxelize.point_features on its output, like
+           spconv. Its two parts are also reported apart. It is compiled (JIT) before timing.
 - numpy alone: the same function frame after frame with nothing in between, in a fresh
            process that has loaded only NumPy: how a server or the training loader calls it.
            If the allocator hands memory back between frames, the page faults show here.
@@ -17,7 +22,16 @@ an order that rotates from round to round), it times:
 Medians over all rounds and frames, in ms per frame, one thread, with the minor page faults per
 frame beside them (fresh pages are expensive on this VM and show up as time). spconv is
 installed only in its own virtual environment (see docs/voxelizer.md), never as a project
-dependency; without it the table says so and shows the NumPy and floor columns.
+dependency; without it the table says so and leaves its rows out. numba likewise lives only in
+an environment of its own, never a project dependency:
+
+    python3 -m venv /work/numba_env
+    /work/numba_env/bin/pip install -c requirements-lock.txt numpy tqdm matplotlib
+    /work/numba_env/bin/pip install numba          # one that supports the locked NumPy
+    /work/numba_env/bin/pip install --no-deps -e .
+
+and without it the table says so and leaves its rows out. Each of spconv and numba is used
+wherever it imports, so an environment with both measures both.
 """
 from __future__ import annotations
 
@@ -58,6 +72,17 @@ def load_spconv():
     return torch, PointToVoxel
 
 
+def load_numba():
+    """(benchmarks.numba_voxelizer, numba version) or (None, reason)."""
+    try:
+        import numba
+
+        from benchmarks import numba_voxelizer
+    except Exception as e:  # ImportError, or a numba that does not support this NumPy
+        return None, f"{type(e).__name__}: {e}"
+    return numba_voxelizer, numba.__version__
+
+
 def time_alone(preset: str, frames: list[np.ndarray], rounds: int) -> tuple[float, float]:
     """voxelize frame after frame with nothing in between -> (median ms, page faults per frame)."""
     cfg = get_config(preset)
@@ -85,11 +110,13 @@ def alone_in_a_fresh_process(preset: str, kitti_root: Path, rounds: int) -> tupl
     return ms, faults
 
 
-def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv,
+def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv, numba,
                  kitti_root: Path) -> dict:
     cfg = get_config(preset)
     t = cfg.max_points_per_voxel
     variants = {}
+    parts = {}  # the parts of the two-step variants, timed inside them
+    compile_s = None
 
     def run_numpy(pts):
         return voxelize(pts, cfg)
@@ -106,7 +133,7 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv,
             max_num_voxels=cfg.max_voxels,
             max_num_points_per_voxel=t,
         )
-        parts = {"spconv only": [], "features only": []}
+        parts.update({"spconv only": [], "features only": []})
 
         def run_spconv(pts):
             t0 = time.perf_counter()
@@ -119,6 +146,25 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv,
             return feats, coords, num
 
         variants["spconv+features"] = run_spconv
+
+    if numba[0] is not None:
+        numba_vox = numba[0].make_numba_voxelizer(cfg)
+        t0 = time.perf_counter()
+        numba_vox(frames[0])  # the JIT compiles on the first call
+        compile_s = time.perf_counter() - t0
+        parts.update({"numba only": [], "features only (numba)": []})
+
+        def run_numba(pts):
+            t0 = time.perf_counter()
+            vox, coords, num = numba_vox(pts)
+            t1 = time.perf_counter()
+            feats = point_features(vox, num)
+            t2 = time.perf_counter()
+            parts["numba only"].append(t1 - t0)
+            parts["features only (numba)"].append(t2 - t1)
+            return feats, coords, num
+
+        variants["numba+features"] = run_numba
 
     # The floor: buffers allocated once, so only the traffic is timed.
     sizes = []
@@ -140,9 +186,8 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv,
     for name, fn in variants.items():  # warm-up: first calls allocate and fault pages
         for pts in frames:
             fn(pts)
-    if spconv[0] is not None:
-        parts["spconv only"].clear()
-        parts["features only"].clear()
+    for v in parts.values():
+        v.clear()
     for r in range(rounds):
         for i, pts in enumerate(frames):
             order = names[r % len(names):] + names[: r % len(names)]
@@ -162,13 +207,12 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv,
                     counts[name].append(res.num_voxels if name == "numpy" else len(res[2]))
                 del res
     med = {name: 1e3 * float(np.median(v)) for name, v in times.items()}
-    if spconv[0] is not None:
-        med.update({name: 1e3 * float(np.median(v)) for name, v in parts.items()})
+    med.update({name: 1e3 * float(np.median(v)) for name, v in parts.items()})
     per_frame = {name: f / (rounds * len(frames)) for name, f in faults.items()}
     med["numpy alone"], per_frame["numpy alone"] = alone_in_a_fresh_process(preset, kitti_root,
                                                                             rounds)
     return {"config": cfg, "median_ms": med, "voxels": counts, "faults": per_frame,
-            "points": [len(p) for p in frames]}
+            "points": [len(p) for p in frames], "numba_compile_s": compile_s}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -189,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(time_alone(args.alone, frames, args.rounds)))
         return 0
     spconv = load_spconv()
+    numba = load_numba()
 
     load0 = os.getloadavg()
     print(f"# bench_voxelize: {len(frames)} KITTI frames ({', '.join(ids)}; "
@@ -196,15 +241,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# {cpu_name()}, {os.cpu_count()} cores; Python {platform.python_version()}, "
           f"NumPy {np.__version__}; one thread")
     if spconv[0] is None:
-        print(f"# spconv NOT available ({spconv[1]}): only the NumPy and floor columns are "
-              f"measured. Install it in its own environment (docs/voxelizer.md) to compare.")
+        print(f"# spconv NOT available ({spconv[1]}): the spconv rows are not measured. "
+              f"Install it in its own environment (docs/voxelizer.md) to compare.")
     else:
         import spconv as spconv_pkg
         print(f"# spconv {getattr(spconv_pkg, '__version__', '?')} (CPU PointToVoxel), "
               f"torch {spconv[0].__version__}")
+    if numba[0] is None:
+        print(f"# numba NOT available ({numba[1]}): the numba rows are not measured. Install it "
+              f"in its own environment (this script's docstring) to compare.")
+    else:
+        print(f"# numba {numba[1]} (benchmarks/numba_voxelizer.py, JIT-compiled before timing)")
     print(f"# load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
 
-    results = [bench_preset(p, frames, args.rounds, spconv, args.kitti_root)
+    results = [bench_preset(p, frames, args.rounds, spconv, numba, args.kitti_root)
                for p in args.presets]
     load1 = os.getloadavg()
 
@@ -215,7 +265,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"## preset {cfg.preset}: voxel {cfg.voxel_size} m, grid {w}x{h}x{d}, "
               f"T={cfg.max_points_per_voxel}, max_voxels={cfg.max_voxels}")
         print(f"voxels per frame: numpy {res['voxels']['numpy']}"
-              + (f", spconv {res['voxels']['spconv+features']}" if spconv[0] is not None else ""))
+              + (f", spconv {res['voxels']['spconv+features']}" if spconv[0] is not None else "")
+              + (f", numba {res['voxels']['numba+features']}" if numba[0] is not None else ""))
+        if numba[0] is not None:
+            print(f"numba first call, with the JIT compile if not done yet (not timed): "
+                  f"{res['numba_compile_s']:.2f} s")
         print()
         print("| variant | median ms / frame | vs numpy | page faults / frame |")
         print("| --- | ---: | ---: | ---: |")
@@ -228,6 +282,11 @@ def main(argv: list[str] | None = None) -> int:
                       flt["spconv+features"]),
                      ("  of which spconv PointToVoxel", med["spconv only"], None),
                      ("  of which point_features (NumPy)", med["features only"], None)]
+        if numba[0] is not None:
+            rows += [("numba voxelizer + point_features", med["numba+features"],
+                      flt["numba+features"]),
+                     ("  of which the numba voxelizer", med["numba only"], None),
+                     ("  of which point_features (NumPy)", med["features only (numba)"], None)]
         rows.append(("memory floor (copy points + write output once)", med["floor"],
                      flt["floor"]))
         for name, ms, f in rows:
@@ -238,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
             ratio = med["numpy"] / med["spconv+features"]
             verdict = "meets" if ratio <= 0.8 else "misses"
             print(f"numpy / (spconv + features) = {ratio:.2f} ({verdict} the 0.8 target)")
+        if numba[0] is not None:
+            print(f"numpy / (numba + features) = {med['numpy'] / med['numba+features']:.2f}")
         print(f"numpy / floor = {med['numpy'] / med['floor']:.1f}x "
               f"({med['numpy'] - med['floor']:.2f} ms above the floor)")
     print()

@@ -269,8 +269,10 @@ class Pipeline:
 
     def prepare(self, points: np.ndarray) -> Prepared:
         """The NumPy steps before the graphs: points (N, >=4) float32 -> Prepared (levelled to
-        the road where config.level_ground says so, voxelized). Apart from `finish` so that the
-        service can prepare one request while another one's graphs run."""
+        the road where config.level_ground says so, voxelized). Apart from `finish` for what
+        needs the voxels alone (head, the benchmarks that time a graph); the service runs both
+        in one go: preparing the next request beside the current one's graphs did not pay on
+        2 cores (docs/performance.md)."""
         t0 = time.perf_counter()
         points, plane = level_points(points, self.config)  # timed as voxelize
         vox = voxelize(points, self.config)
@@ -315,7 +317,7 @@ class Pipeline:
 
     def head(self, points: np.ndarray) -> np.ndarray:
         """The raw head output (1, A*(8+K+D), H', W') of one cloud, for parity checks."""
-        vox = voxelize(level_points(points, self.config)[0], self.config)
+        vox = self.prepare(points).voxels
         return self._head(vox, self._features(vox))
 
     def warmup(self, rounds: int = 2) -> None:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import time
 
 from typing import Annotated, Literal
 
@@ -125,15 +124,16 @@ async def _limited_stream(request: Request, settings: Settings):
     """The request body in chunks, refused with 413 past the byte cap (before it is buffered)
     and with 408 when it has not arrived whole within the deadline."""
     total = 0
-    deadline = time.monotonic() + settings.body_timeout_s
+    deadline = asyncio.get_running_loop().time() + settings.body_timeout_s
     stream = request.stream().__aiter__()
     while True:
-        left = deadline - time.monotonic()
         try:
-            chunk = await asyncio.wait_for(stream.__anext__(), timeout=max(left, 0.001))
+            # timeout_at, not wait_for: wait_for makes a task for each of a 2 MB body's chunks
+            async with asyncio.timeout_at(deadline):
+                chunk = await stream.__anext__()
         except StopAsyncIteration:
             return
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise ClientError(408, f"the upload did not arrive within {settings.body_timeout_s:g} s")
         except ClientDisconnect:
             raise ClientError(400, "the client disconnected during the upload")

@@ -132,6 +132,22 @@ def test_no_reflectance_field_gives_zeros_and_says_so(frame, tmp_path):
     assert not got[:, 3].any() and info.reflectance_field is None and info.warnings
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_auto_scale_is_decided_by_the_finite_rows_only(frame, bad):
+    # A .bin keeps its non-finite rows for the voxelizer to count; such a row's reflectance
+    # (here 300, on a row whose x is NaN or Inf) must not make "auto" divide by 255.
+    points = frame.copy()
+    points[5] = [bad, 1.0, 1.0, 300.0]
+    scale, auto, _ = pointcloud.scale_reflectance(points, "auto")
+    assert (scale, auto) == (1.0, True) and points[5, 3] == 300.0
+    points[7, 3] = 200.0  # a finite row above 1 does decide it
+    scale, _, _ = pointcloud.scale_reflectance(points, "auto")
+    assert scale == 255.0 and points[7, 3] == np.float32(200.0) / np.float32(255.0)
+    unit = frame.copy()
+    assert pointcloud.scale_reflectance(unit, "auto")[0] == 1.0
+    assert np.array_equal(unit, frame)
+
+
 def test_the_reflectance_scale(frame, tmp_path):
     path = write_cloud(on_255(frame), tmp_path / "f.pcd", "pcd-binary")
     auto, info = read_cloud(path)

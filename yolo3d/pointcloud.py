@@ -220,8 +220,14 @@ def scale_reflectance(points: np.ndarray, option: str | float
     four columns, so a NaN or Inf row (the .bin path keeps them for the voxelizer to count)
     cannot decide it."""
     reflectance = points[:, 3]
-    finite = reflectance[np.isfinite(points).all(axis=1)]
-    top = float(finite.max()) if len(finite) else 0.0
+    values = points.reshape(-1)
+    # min and max propagate NaN and reach +-Inf: two fast reductions clear the usual all-finite
+    # cloud (a row-wise isfinite(...).all(axis=1) took 2.5 ms of a 120k-point frame)
+    if len(values) and np.isfinite(values.min()) and np.isfinite(values.max()):
+        top = float(reflectance.max())
+    else:
+        finite = reflectance[np.isfinite(points).all(axis=1)]
+        top = float(finite.max()) if len(finite) else 0.0
     auto = option == AUTO
     scale = (EIGHT_BIT_FULL_SCALE if top > MODEL_FULL_SCALE else 1.0) if auto else float(option)
     if scale != 1.0:
