@@ -336,7 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="worker processes, default 1")
     p.add_argument("--provider", default=None, help="auto (default), cuda, openvino or cpu")
     p.add_argument("--precision", default=None, help="auto (default), fp32, fp16, bf16 or int8")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per session")
+    p.add_argument("--threads", type=int, default=None,
+                   help="onnxruntime threads of the 3dnet graph (the VFE runs on one)")
     _add_ray_arguments(p, "serve on Ray Serve, the same API", "1")
     p.add_argument("--max-replicas", type=int, default=None,
                    help="with --ray: autoscale between --replicas and this many")
