@@ -5,7 +5,8 @@
         --precision bf16 --model server/bundles/default --model PAPER_BUNDLE
 
 Every stage the service runs on a request, on the three real KITTI frames of samples/ (median
-ms over rounds x frames, after a warm-up round): parsing the .bin body (as /v1/detect does),
+ms over rounds x frames, after a warm-up round): parsing the .bin body (parse_points, as
+/v1/detect does for a .bin; its reflectance-scale check after it is another ~0.1 ms),
 voxelize (with the ground fit), vfe.onnx, 3dnet.onnx, decode + NMS, timed by `Pipeline.run`
 itself. Beside each, its floor on this machine, measured in the same run:
 
