@@ -58,7 +58,8 @@ class Bundle:
         whose reader lacks an op the other runtimes run fastest: onnx_export.VOXEL_MAX_OPS)."""
         try:
             entry = self.manifest["graphs"][precision][graph]
-            return self.path / entry.get(provider, entry)["file"]
+            alternative = entry.get(provider)
+            return self.path / (alternative if isinstance(alternative, dict) else entry)["file"]
         except KeyError:
             raise BundleError(f"bundle {self.path} has no {precision} {graph} graph; it has "
                               f"{', '.join(self.precisions)}") from None
