@@ -167,10 +167,10 @@ def decode_candidates(head: np.ndarray, anchors: np.ndarray, config: Config,
     a, c = config.num_anchors_per_cell, config.anchor_channels
     _, h, w = head.shape
     planes = np.asarray(head).reshape(a, c, h, w)
-    anchor_of, row, col = np.nonzero(planes[:, BOX_CODE] >= _objectness_cut(score_threshold))
-    index = (row * w + col) * a + anchor_of  # the predictor's place in make_anchors' order
-    order = np.argsort(index, kind="stable")
-    anchor_of, row, col, index = anchor_of[order], row[order], col[order], index[order]
+    # The plane seen as (H, W, A): nonzero then lists the predictors in make_anchors' order.
+    above = planes[:, BOX_CODE].transpose(1, 2, 0) >= _objectness_cut(score_threshold)
+    row, col, anchor_of = np.nonzero(above)
+    index = (row * w + col) * a + anchor_of  # the predictor's place in that order
     x = planes[anchor_of, :, row, col].astype(np.float64)  # (M', 8+K+D)
     objectness, probs = _confidences(x, config)
     passing = np.flatnonzero(objectness * probs.max(axis=1) >= score_threshold)
