@@ -25,6 +25,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from yolo3d.model.config import get_config
+
 ROOT = Path(__file__).resolve().parents[1]
 YOLO3D = [sys.executable, "-m", "yolo3d.cli"]
 START = ROOT / "checkpoints" / "synthetic_fast" / "last.pt"  # the synthetic-only model
@@ -47,6 +49,19 @@ RECIPES: dict[str, dict] = {
               "config": {"direction_bins": 2, "level_ground": True,
                          "train": {"gt_paste": [10, 8, 8], "z_shift": 0.1, "tilt": 0.02}}},
 }
+
+
+def _finer(layers: tuple) -> list:
+    """The fast preset's 3DNet without its last pool: output stride 4 (0.8 m cells, the
+    thesis' own grid) for 1.3x the MACs; the convolutions keep the start's weights."""
+    last = max(i for i, layer in enumerate(layers) if layer[0] == "pool")
+    return [list(layer) for i, layer in enumerate(layers) if i != last]
+
+
+# The head change of issue 16 item 5, on top of the mixed row.
+RECIPES["stride4"] = {**RECIPES["mixed"],
+                      "config": {**RECIPES["mixed"]["config"],
+                                 "net_layers": _finer(get_config("fast").net_layers)}}
 SHOWN = [("Car", "bbox"), ("Car", "bev"), ("Car", "3d"), ("Car", "aos"),
          ("Pedestrian", "bev"), ("Pedestrian", "3d"), ("Cyclist", "bev"), ("Cyclist", "3d")]
 

@@ -285,7 +285,9 @@ def _load_init(model: nn.Module, config: Config, path: Path, device: torch.devic
     a ValueError that says so."""
     state = load_checkpoint(path, device)
     weights = dict(state["model"])
-    fresh = _widen_head(weights, Config.from_dict(state["config"]), config, model)
+    old = Config.from_dict(state["config"])
+    renumbered = _renumber_body(weights, old, config)
+    fresh = _widen_head(weights, old, config, model)
     try:
         model.load_state_dict(weights)
     except RuntimeError as e:
@@ -295,8 +297,43 @@ def _load_init(model: nn.Module, config: Config, path: Path, device: torch.devic
                          f"run's network: {first}") from None
     if say:
         extra = f"; the head's {fresh} new channels per anchor start afresh" if fresh else ""
+        if renumbered:
+            extra += (f"; its 3DNet had output stride {old.output_stride}, this one "
+                      f"{config.output_stride} (the same convolutions, other pools)")
         print(f"yolo3d train: starting from the weights of {path} (epoch {state['epoch']})"
               f"{extra}", file=sys.stderr)
+
+
+def _renumber_body(weights: dict, old: Config, new: Config) -> bool:
+    """Where the two 3DNet bodies hold the same convolutions and differ only in their pools (a
+    finer or coarser head), rename the checkpoint's body weights to this body's module indices
+    (nn.Sequential numbers the pools too). -> whether anything was renamed."""
+    def convs(layers: tuple) -> list:
+        return [layer for layer in layers if layer[0] == "conv"]
+
+    if old.net_layers == new.net_layers or convs(old.net_layers) != convs(new.net_layers):
+        return False
+    # Each conv layer is a (Conv2d, BatchNorm2d, activation) triple and each pool one module.
+    def starts(layers: tuple) -> list[int]:
+        index, out = 0, []
+        for layer in layers:
+            if layer[0] == "conv":
+                out.append(index)
+            index += 3 if layer[0] == "conv" else 1
+        return out
+
+    moved = dict(zip(starts(old.net_layers), starts(new.net_layers)))
+    renamed = {}
+    for name, value in weights.items():
+        parts = name.split(".")
+        if name.startswith("net.body.") and len(parts) > 3:
+            first = int(parts[2])
+            base = max(s for s in moved if s <= first)
+            parts[2] = str(moved[base] + first - base)
+        renamed[".".join(parts)] = value
+    weights.clear()
+    weights.update(renamed)
+    return True
 
 
 def _widen_head(weights: dict, old: Config, new: Config, model: nn.Module) -> int:

@@ -245,6 +245,25 @@ def test_two_data_sets_mixed_validated_on_both_and_fine_tuned(tiny_data, kitti_r
     for k, v in run.model.state_dict().items():
         if not k.startswith("net.head."):
             assert torch.equal(v, init[k]), k
+    # A finer head (the last pool gone, output stride 4) keeps every convolution's weights,
+    # although nn.Sequential numbers the body's modules differently.
+    layers = list(cfg.net_layers)
+    layers.pop(max(i for i, layer in enumerate(layers) if layer[0] == "pool"))
+    finer = cfg.replace(net_layers=tuple(layers))
+    assert finer.output_stride == cfg.output_stride // 2
+    run = train_module._start(finer, RunOptions(data=tiny_data, out=tmp_path / "s4",
+                                                init=first / "last.pt", progress=False))
+    convs = [m for m in run.model.net.body if isinstance(m, torch.nn.Conv2d)]
+    norms = [m for m in run.model.net.body if isinstance(m, torch.nn.BatchNorm2d)]
+    start = Yolo3D(cfg)
+    start.load_state_dict(init)
+    for mine, theirs in zip(convs + norms,
+                            [m for m in start.net.body if isinstance(m, torch.nn.Conv2d)]
+                            + [m for m in start.net.body if isinstance(m, torch.nn.BatchNorm2d)]):
+        assert torch.equal(mine.weight, theirs.weight)
+    assert torch.equal(norms[-1].running_var, [m for m in start.net.body
+                                               if isinstance(m, torch.nn.BatchNorm2d)][-1].running_var)
+    assert len(convs) == 13 and torch.equal(run.model.net.head.weight, start.net.head.weight)
     with pytest.raises(ValueError, match="2 --mix values for 3 data roots"):
         train_module._start(cfg, RunOptions(data=[tiny_data] * 3, mix=[1, 1], out=tmp_path / "y",
                                             progress=False))
