@@ -90,8 +90,12 @@ def test_options_are_parameters_and_outputs_can_be_chosen(client, v1, points):
     b = _infer(client, info["name"], lowered, score_threshold=THRESHOLD).as_numpy("boxes")
     c = _infer(client, info["name"], lowered, score_threshold=THRESHOLD,
                sensor_height=1.73 + 0.3).as_numpy("boxes")
-    # (to the float32 rounding of a move down and back: millimetres)
-    np.testing.assert_allclose(c, a, atol=0.02)
+    # To the float32 rounding of a move down and back (millimetres), which can also swap two
+    # detections of nearly equal score: each box of c is matched to the nearest of a.
+    assert len(c) == len(a) > 0
+    nearest = np.linalg.norm(c[:, None, :3] - a[None, :, :3], axis=-1).argmin(axis=1)
+    assert sorted(nearest.tolist()) == list(range(len(a)))
+    np.testing.assert_allclose(c, a[nearest], atol=0.02)
     assert b.shape != a.shape or not np.allclose(b, a, atol=0.1)
 
 
