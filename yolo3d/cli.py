@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="KITTI object evaluation (bbox, BEV, 3D, AOS; R11 and R40)")
     p.add_argument("--gt", required=True, help="ground-truth label folder, or a KITTI root")
     p.add_argument("--pred", required=True, help="folder of KITTI result files")
-    p.add_argument("--split", default=None, help="ImageSets file listing the frames to evaluate")
+    p.add_argument("--split", default=None, help="the frames to evaluate: an ImageSets file, or its name in the --gt root's ImageSets/ (val)")
     p.add_argument("--classes", nargs="+", default=["Car", "Pedestrian", "Cyclist"])
     p.add_argument("--json", default=None, help="write the nested AP dictionary as JSON here")
     p.add_argument("--plots", default=None, help="write precision-recall PNGs into this folder")

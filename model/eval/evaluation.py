@@ -423,7 +423,8 @@ def evaluate(gt: Path, pred: Path, split_file: Path | None = None,
 
     gt: a label folder (NNNNNN.txt) or a KITTI root (then ROOT/training/label_2). pred: a folder
     of result files named like the labels (or holding them in data/, as the devkit's layout).
-    split_file: an ImageSets file; only its frames are evaluated (all label files otherwise).
+    split_file: an ImageSets file, or the name of one in gt's ImageSets/ ('val'); only its
+    frames are evaluated (all label files otherwise).
     missing: what a frame without a result file means: "error" (the devkit's behaviour: it
     stops; here FileNotFoundError naming the file) or "empty" (no detections in that frame).
     A missing label file is always a FileNotFoundError; malformed files a ValueError naming
@@ -434,9 +435,12 @@ def evaluate(gt: Path, pred: Path, split_file: Path | None = None,
     label_dir = _label_dir(Path(gt))
     pred_dir = _pred_dir(Path(pred))
     if split_file is not None:
+        named = Path(gt) / "ImageSets" / f"{split_file}.txt"
         split_file = Path(split_file)
-        if not split_file.is_file():
-            raise FileNotFoundError(f"{split_file}: no such split file")
+        if not split_file.is_file() and named.is_file():
+            split_file = named  # a split's name, as `yolo3d predict --split` takes it
+        elif not split_file.is_file():
+            raise FileNotFoundError(f"{split_file}: no such split file (nor {named})")
         ids = read_image_set(split_file)
     else:
         ids = sorted(p.stem for p in label_dir.glob("*.txt"))

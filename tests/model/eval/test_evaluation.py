@@ -587,6 +587,12 @@ def test_end_to_end_on_the_real_sample_labels(kitti_root, tmp_path):
     r3 = evaluate(root / "training" / "label_2", tmp_path / "pred", split_file=split)
     assert r3.num_frames == 3
     assert r3.num_valid_gt["Car"]["moderate"] == r.num_valid_gt["Car"]["moderate"] // 50
+    # Or a split's name in the root's ImageSets/, as `yolo3d predict --split` takes it.
+    (root / "ImageSets").mkdir()
+    (root / "ImageSets" / "first.txt").write_text("000000\n000001\n")
+    assert evaluate(root, tmp_path / "pred", split_file="first").num_frames == 2
+    with pytest.raises(FileNotFoundError, match="no such split file.*ImageSets/second.txt"):
+        evaluate(root, tmp_path / "pred", split_file="second")
 
 
 def test_empty_result_files(kitti_root, tmp_path):
