@@ -348,3 +348,49 @@ def test_learning_rate_schedule():
     assert lrs[0] == pytest.approx(cfg.train.lr * 0.1)
     assert max(lrs) == pytest.approx(cfg.train.lr, rel=1e-3)
     assert lrs[-1] == pytest.approx(cfg.train.lr * 0.01)
+
+
+def _near_field(labels: kitti.Labels) -> kitti.Labels:
+    """The objects whose centre lies a 1.6 m cell or more inside the fine-tune's crop (x < 38.4 m
+    ahead, |y| < 19.2 m), in the camera frame: z ahead, x to the right."""
+    keep = (labels.location[:, 2] < 36.0) & (np.abs(labels.location[:, 0]) < 17.6)
+    return labels[keep]
+
+
+def test_a_short_fine_tune_on_real_frames_beats_the_synthetic_start(kitti_real_root, tmp_path,
+                                                                    deterministic_two_threads):
+    """128 steps on the real frames of two thirds of the drives raise Car AP_BEV on the other
+    third's drives above the synthetic-only model's. The validation fold is the one of most
+    drives (14 drives, 30 frames; benchmarks/results/real_folds3). To fit the suite, the frames
+    are cropped to 38.4 x 38.4 m (a quarter of the range: the network is convolutional, the
+    start's weights fit) and the near field alone is evaluated."""
+    from yolo3d.model.eval.evaluation import evaluate_labels
+    from yolo3d.model.predict import predict_frames
+
+    start = REPO / "checkpoints" / "synthetic_fast" / "last.pt"
+    folds = REPO / "benchmarks" / "results" / "real_folds3" / "fold2"
+    _, cfg, state = model_from_checkpoint(start)
+    cfg = cfg.replace(x_range=(0.0, 38.4), y_range=(-19.2, 19.2))
+    val = kitti.read_image_set(folds / "val.txt")
+
+    def car_bev(weights: dict) -> float:
+        model = Yolo3D(cfg)
+        model.load_state_dict(weights)
+        gts, dts = predict_frames(model, kitti_real_root, val, cfg, torch.device("cpu"),
+                                  cfg.eval_score_threshold)
+        result = evaluate_labels([_near_field(g) for g in gts], [_near_field(d) for d in dts],
+                                 classes=("Car",))
+        return result.to_json()["ap"]["strict"]["Car"]["bev"]["R40"]["moderate"]
+
+    before = car_bev(state["model"])
+    tuned = cfg.replace(train=dataclasses.replace(cfg.train, epochs=8, workers=0, val_every=1000))
+    train(tuned, RunOptions(data=kitti_real_root, train_split=folds / "train.txt",
+                            val_split=folds / "val.txt", max_val_frames=1, init=start,
+                            out=tmp_path, progress=False))
+    after = car_bev(load_checkpoint(tmp_path / "last.pt")["model"])
+    # Measured (docs/testing.md, "The real fine-tune test"): this test 31.7 -> 44.6 (45.3 with
+    # ATen's scalar kernels); the same run at one thread, seeds 0 / 1 / 2: 31.7 -> 43.8 / 42.3 /
+    # 42.0, and the other two folds (seed 0) 39.7 -> 56.5 and 42.3 -> 59.2. With x and y
+    # swapped in the box targets (a broken pipeline): 31.7 -> 2.4. 5 points is half the
+    # smallest gain measured.
+    assert after >= before + 5.0, (before, after)
