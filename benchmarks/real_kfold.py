@@ -62,6 +62,12 @@ def _finer(layers: tuple) -> list:
 RECIPES["stride4"] = {**RECIPES["mixed"],
                       "config": {**RECIPES["mixed"]["config"],
                                  "net_layers": _finer(get_config("fast").net_layers)}}
+# Hard negatives (issue 16 item 6), a branch off the height row (its 128 steps, not mixed's
+# 456, to be measured in one session): the 16 most confident empty predictors of each frame
+# count again, twice as much (lambda_hard 2 against lambda_noobj 0.5).
+RECIPES["negatives"] = {**RECIPES["height"],
+                        "config": {**RECIPES["height"]["config"], "hard_negatives": 16,
+                                   "lambda_hard": 2.0}}
 SHOWN = [("Car", "bbox"), ("Car", "bev"), ("Car", "3d"), ("Car", "aos"),
          ("Pedestrian", "bev"), ("Pedestrian", "3d"), ("Cyclist", "bev"), ("Cyclist", "3d")]
 

@@ -115,6 +115,11 @@ class Config:
     lambda_coord: float = 5.0
     lambda_noobj: float = 0.5
     lambda_direction: float = 1.0
+    # Hard negatives: per frame, the hard_negatives no-object predictors of highest confidence
+    # (the clutter the model mistakes for objects) are also counted in a term of their own,
+    # times lambda_hard; 0 leaves the thesis' loss.
+    hard_negatives: int = 0
+    lambda_hard: float = 2.0
     ignore_iou: float = 0.6
     # Inference (docs/design.md §5).
     score_threshold: float = 0.5
@@ -151,6 +156,9 @@ class Config:
         missing = {c for c in self.classes} - {a.cls for a in self.anchors}
         if missing:
             raise ValueError(f"no anchor for classes {sorted(missing)}")
+        if self.hard_negatives < 0 or self.lambda_hard < 0:
+            raise ValueError(f"hard_negatives and lambda_hard must be >= 0, got "
+                             f"{self.hard_negatives}, {self.lambda_hard}")
         if self.max_points_per_voxel < 1 or self.max_voxels < 1:
             raise ValueError("max_points_per_voxel and max_voxels must be >= 1")
         if (self.ground_cell <= 0 or self.ground_inlier <= 0 or self.ground_max_slope < 0

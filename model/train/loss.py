@@ -8,6 +8,8 @@ Per responsible predictor (obj) and per other predictor (noobj, minus the ignore
     obj   =                sum_obj (C - 1)^2             C = sigmoid(c)
     noobj = lambda_noobj * sum_noobj C^2
     cls   =                sum_obj sum_k (p_k - [k = class])^2    p = softmax over K
+    hard  = lambda_hard  * sum_frames sum_topk(noobj) C^2      (only with hard_negatives = k:
+                           the k no-object predictors of highest C in each frame, again)
 
 Every term is summed over the batch and divided by the batch size, and returned by name so that
 the training log shows each one.
@@ -22,12 +24,20 @@ from yolo3d.model.config import Config
 
 # The terms `yolo_loss` can return, in the order the logs write them ("dir" only with
 # direction bins).
-LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "dir", "total")
+LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "dir", "hard", "total")
 
 
 def loss_terms(config: Config) -> tuple[str, ...]:
     """The terms `yolo_loss` returns for this config."""
-    return tuple(k for k in LOSS_TERMS if k != "dir" or config.direction_bins)
+    return tuple(k for k in LOSS_TERMS
+                 if (k != "dir" or config.direction_bins) and (k != "hard" or config.hard_negatives))
+
+
+def hardest_negatives(conf: torch.Tensor, noobj: torch.Tensor, k: int) -> torch.Tensor:
+    """conf (B, H, W, A) confidences, noobj (B, H, W, A) bool -> (B, k) the k highest
+    confidences among each frame's no-object predictors (0 where a frame has fewer)."""
+    flat = torch.where(noobj, conf, torch.zeros_like(conf)).flatten(1)
+    return flat.topk(min(k, flat.shape[1]), dim=1).values
 
 def split_head(head: torch.Tensor, config: Config) -> torch.Tensor:
     """head (B, A*(8+K+D), H, W) -> (B, H, W, A, 8+K+D): per anchor t_x..t_yaw, c, p_1..p_K,
@@ -66,6 +76,9 @@ def yolo_loss(head: torch.Tensor, obj: torch.Tensor, box: torch.Tensor, cls: tor
                                            config.direction_bins).to(o.dtype)
         d = torch.softmax(o[:, BOX_CODE + 1 + k:], dim=-1)
         terms["dir"] = config.lambda_direction * ((d - bins) ** 2).sum()
+    if config.hard_negatives:
+        terms["hard"] = config.lambda_hard * (
+            hardest_negatives(conf, noobj, config.hard_negatives) ** 2).sum()
     terms = {name: value / batch for name, value in terms.items()}
     terms["total"] = sum(terms.values())
     return terms

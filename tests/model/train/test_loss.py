@@ -126,3 +126,30 @@ def test_the_direction_term_with_direction_bins():
     assert "dir" not in yolo_loss(_perfect_head(t := assign_targets(boxes, np.array([0, 1]),
                                                                       ANCHORS, CFG)),
                                   *_batch(t), CFG)
+
+
+def test_hard_negatives_count_the_most_confident_empty_predictors_again():
+    _, t = _scene()
+    head = _perfect_head(t)
+    obj, box, cls, ignore = _batch(t)
+    per = split_head(head, CFG)
+    r, c, a = np.argwhere(t.obj)[0]
+    empty = np.argwhere(~t.obj)
+    logits = {0: [2.0, 0.0, -1.0], 1: [1.0]}  # frame -> the empty predictors raised
+    for b, values in logits.items():
+        for (er, ec, ea), v in zip(empty[:len(values)], values):
+            per[b, er, ec, ea, 7] = v
+    per[0, r, c, a, 7] = 5.0  # a responsible predictor, however confident, is no negative
+    ignore[1, empty[0][0], empty[0][1], empty[0][2]] = True  # nor is an ignored one
+    hard = CFG.replace(hard_negatives=2, lambda_hard=3.0)
+    terms = yolo_loss(head, obj, box, cls, ignore, hard)
+    sig = lambda x: 1 / (1 + np.exp(-x))  # noqa: E731
+    # Frame 0's two most confident empty predictors; frame 1's is ignored, its next best
+    # empty ones are at sigmoid(-30).
+    want = 3.0 * (sig(2.0) ** 2 + sig(0.0) ** 2 + 2 * sig(-30.0) ** 2) / 2
+    assert float(terms["hard"]) == pytest.approx(want, rel=1e-5)
+    plain = yolo_loss(head, obj, box, cls, ignore, CFG)
+    assert "hard" not in plain and float(terms["noobj"]) == pytest.approx(float(plain["noobj"]))
+    assert float(terms["total"]) == pytest.approx(float(plain["total"]) + want, rel=1e-5)
+    with pytest.raises(ValueError, match="hard_negatives and lambda_hard"):
+        CFG.replace(hard_negatives=-1)
