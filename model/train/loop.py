@@ -281,8 +281,9 @@ def _load_init(model: nn.Module, config: Config, path: Path, device: torch.devic
                say: bool) -> None:
     """--init: the weights of another run's checkpoint (its optimiser, schedule and history
     stay behind). A checkpoint whose head lacks this run's direction bins gives every weight
-    but those new channels, which start afresh. Weights of another shape (another preset) are
-    a ValueError that says so."""
+    but those new channels, which start afresh; one whose 3DNet differs only in its pools (an
+    output stride of 8 into one of 4) gives every weight, renumbered. Weights of another shape
+    (another preset) are a ValueError that says so."""
     state = load_checkpoint(path, device)
     weights = dict(state["model"])
     old = Config.from_dict(state["config"])
@@ -313,7 +314,8 @@ def _renumber_body(weights: dict, old: Config, new: Config) -> bool:
 
     if old.net_layers == new.net_layers or convs(old.net_layers) != convs(new.net_layers):
         return False
-    # Each conv layer is a (Conv2d, BatchNorm2d, activation) triple and each pool one module.
+    # As networks.ThreeDNet builds its body: a conv layer is a (Conv2d, BatchNorm2d,
+    # LeakyReLU) triple, a pool one module.
     def starts(layers: tuple) -> list[int]:
         index, out = 0, []
         for layer in layers:
