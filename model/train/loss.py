@@ -23,7 +23,7 @@ from yolo3d.model.config import Config
 
 
 # The terms `yolo_loss` can return, in the order the logs write them ("dir" only with
-# direction bins).
+# direction bins, "hard" only with hard negatives).
 LOSS_TERMS = ("coord", "size", "yaw", "obj", "noobj", "cls", "dir", "hard", "total")
 
 
@@ -38,6 +38,7 @@ def hardest_negatives(conf: torch.Tensor, noobj: torch.Tensor, k: int) -> torch.
     confidences among each frame's no-object predictors (0 where a frame has fewer)."""
     flat = torch.where(noobj, conf, torch.zeros_like(conf)).flatten(1)
     return flat.topk(min(k, flat.shape[1]), dim=1).values
+
 
 def split_head(head: torch.Tensor, config: Config) -> torch.Tensor:
     """head (B, A*(8+K+D), H, W) -> (B, H, W, A, 8+K+D): per anchor t_x..t_yaw, c, p_1..p_K,
