@@ -17,7 +17,8 @@ import numpy as np
 
 from yolo3d.model.eval.matching import (BOX_METRICS, ObjectArrays, greedy_assignment, object_arrays,
                                         overlapping_pairs)
-from yolo3d.model.kitti import Labels, read_image_set, read_labels
+from yolo3d.model.kitti import Labels, read_labels
+from yolo3d.model.results import split_frame_ids
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 DIFFICULTIES = ("easy", "moderate", "hard")
@@ -435,13 +436,7 @@ def evaluate(gt: Path, pred: Path, split_file: Path | None = None,
     label_dir = _label_dir(Path(gt))
     pred_dir = _pred_dir(Path(pred))
     if split_file is not None:
-        named = Path(gt) / "ImageSets" / f"{split_file}.txt"
-        split_file = Path(split_file)
-        if not split_file.is_file() and named.is_file():
-            split_file = named  # a split's name, as `yolo3d predict --split` takes it
-        elif not split_file.is_file():
-            raise FileNotFoundError(f"{split_file}: no such split file (nor {named})")
-        ids = read_image_set(split_file)
+        ids = split_frame_ids(Path(gt), split_file)  # as `yolo3d predict --split` reads it
     else:
         ids = sorted(p.stem for p in label_dir.glob("*.txt"))
     if not ids:

@@ -591,7 +591,7 @@ def test_end_to_end_on_the_real_sample_labels(kitti_root, tmp_path):
     (root / "ImageSets").mkdir()
     (root / "ImageSets" / "first.txt").write_text("000000\n000001\n")
     assert evaluate(root, tmp_path / "pred", split_file="first").num_frames == 2
-    with pytest.raises(FileNotFoundError, match="no such split file.*ImageSets/second.txt"):
+    with pytest.raises(FileNotFoundError, match="split 'second': neither a file nor .*ImageSets/second.txt"):
         evaluate(root, tmp_path / "pred", split_file="second")
 
 
