@@ -1,14 +1,15 @@
 """vfe.onnx alone: every VFE graph given, on onnxruntime, at 1 and all intra-op threads.
 
     .venv/bin/python benchmarks/bench_vfe.py [--graph OLD.onnx ...] [--rounds 30]
-    git show e20ee78:server/bundles/default/vfe.onnx > /tmp/vfe_before.onnx   # the graph before
+    git show 1eafc9f:server/bundles/default/vfe.onnx > /tmp/vfe_padded.onnx   # the padded input
     PYTHONPATH=. OV_ENV/bin/python benchmarks/bench_vfe.py --provider openvino
 
 The shipped bundle's vfe.onnx and vfe.openvino.onnx, plus any --graph, on the three real KITTI
 frames of samples/ voxelized as the service does; every (graph, threads) pair runs once per
 frame per round, in an order that rotates from round to round, so they share the machine's
 state. Median ms per frame, after a warm-up round. The features are checked against the first
-graph's (max abs difference printed).
+graph's (max abs difference printed). A graph of a bundle before format 2 (its input `voxels`,
+the padded (V, T, 7) tensor) is fed that form; the time to pad is not counted.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import cpu_name, load_average  # noqa: E402
 from yolo3d.model import kitti  # noqa: E402
 from yolo3d.server.bundle import load_bundle  # noqa: E402
-from yolo3d.server.pipeline import Pipeline  # noqa: E402
+from yolo3d.server.pipeline import Pipeline, vfe_inputs  # noqa: E402
 
 SAMPLES = Path(__file__).resolve().parents[1] / "samples" / "kitti" / "training" / "velodyne"
 
@@ -59,10 +60,9 @@ def main() -> None:
               "vfe.openvino.onnx": bundle.graph("fp32", "vfe", "openvino")}
     graphs.update({Path(g).name: Path(g) for g in args.graph})
     pipe = Pipeline(bundle, provider="cpu")
-    feeds = []
-    for i in range(3):
-        vox = pipe.prepare(kitti.read_velodyne(SAMPLES / f"{i:06d}.bin")).voxels
-        feeds.append({"voxels": vox.point_features, "num_points": vox.num_points})
+    voxels = [pipe.prepare(kitti.read_velodyne(SAMPLES / f"{i:06d}.bin")).voxels for i in range(3)]
+    feeds = {"points": [vfe_inputs(v) for v in voxels],
+             "voxels": [{"voxels": v.point_features, "num_points": v.num_points} for v in voxels]}
     threads = sorted({1, os.cpu_count() or 1})
     runs = {}
     for name, path in graphs.items():
@@ -73,17 +73,19 @@ def main() -> None:
                 print(f"{name} on {args.provider}: cannot load ({str(e).splitlines()[0][:160]})")
     print(f"{cpu_name()}, {os.cpu_count()} CPUs; load average {load_average()} at the start; "
           f"provider {args.provider}; {args.rounds} rounds x 3 real frames "
-          f"({', '.join(str(len(f['num_points'])) for f in feeds)} voxels; "
-          f"{', '.join(str(int(f['num_points'].sum())) for f in feeds)} points)\n")
+          f"({', '.join(str(v.num_voxels) for v in voxels)} voxels; "
+          f"{', '.join(str(v.points_in_voxels) for v in voxels)} points)\n")
     keys = list(runs)
-    ref = [runs[keys[0]].run(None, f)[0] for f in feeds]
-    diff = {k: max(float(np.abs(runs[k].run(None, f)[0] - r).max()) for f, r in zip(feeds, ref))
-            for k in keys}
+    form = {k: runs[k].get_inputs()[0].name for k in keys}  # "points", or "voxels" (padded)
+    ref = [runs[keys[0]].run(None, f)[0] for f in feeds[form[keys[0]]]]
+    diff = {k: max(float(np.abs(runs[k].run(None, f)[0] - r).max())
+                   for f, r in zip(feeds[form[k]], ref)) for k in keys}
     times = {k: [] for k in keys}
     for r in range(args.rounds + 1):
         order = keys[r % len(keys):] + keys[: r % len(keys)]
-        for f in feeds:
+        for i in range(len(voxels)):
             for k in order:
+                f = feeds[form[k]][i]
                 t0 = time.perf_counter()
                 runs[k].run(None, f)
                 if r:

@@ -8,11 +8,11 @@ For each preset and frame, in interleaved order (the variants of one round run b
 an order that rotates from round to round), it times:
 - numpy:   model.voxelize.voxelize (crop, group, sample, cap, 7 features), the whole job.
 - spconv:  spconv.pytorch.utils.PointToVoxel on CPU (crop, group, first T points per voxel,
-           4 raw features), then model.voxelize.point_features on its output, so both columns
-           produce the same (V, T, 7) features. Its two parts are also reported apart.
+           4 raw features), then model.voxelize.point_rows on its output, so both columns
+           produce the same (P, 7) point features and voxel index. Its two parts are also reported apart.
 - numba:   benchmarks/numba_voxelizer.py, a compiled SECOND-style single pass over the points
            (crop, dense voxel -> slot grid, first T points per voxel in input order, first
-           max_voxels voxels to appear), then model.voxelize.point_features on its output, like
+           max_voxels voxels to appear), then model.voxelize.point_rows on its output, like
            spconv. Its two parts are also reported apart. It is compiled (JIT) before timing.
 - numpy alone: the same function frame after frame with nothing in between, in a fresh
            process that has loaded only NumPy: how a server or the training loader calls it.
@@ -58,7 +58,7 @@ sys.path.insert(0, str(REPO))
 from benchmarks.common import cpu_name  # noqa: E402
 from yolo3d.model.config import get_config  # noqa: E402
 from yolo3d.model.kitti import FramePaths, frame_ids, read_velodyne  # noqa: E402
-from yolo3d.model.voxelize import point_features, voxelize  # noqa: E402
+from yolo3d.model.voxelize import point_rows, voxelize  # noqa: E402
 
 
 def load_spconv():
@@ -139,7 +139,7 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv, num
             t0 = time.perf_counter()
             vox, coords, num = gen(torch.from_numpy(pts))
             t1 = time.perf_counter()
-            feats = point_features(vox.numpy(), num.numpy())
+            feats = point_rows(vox.numpy(), num.numpy())
             t2 = time.perf_counter()
             parts["spconv only"].append(t1 - t0)
             parts["features only"].append(t2 - t1)
@@ -158,7 +158,7 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv, num
             t0 = time.perf_counter()
             vox, coords, num = numba_vox(pts)
             t1 = time.perf_counter()
-            feats = point_features(vox, num)
+            feats = point_rows(vox, num)
             t2 = time.perf_counter()
             parts["numba only"].append(t1 - t0)
             parts["features only (numba)"].append(t2 - t1)
@@ -170,7 +170,8 @@ def bench_preset(preset: str, frames: list[np.ndarray], rounds: int, spconv, num
     sizes = []
     for pts in frames:
         v = voxelize(pts, cfg)
-        sizes.append((pts.nbytes, v.point_features.nbytes + v.num_points.nbytes + v.coords.nbytes))
+        out = v.points.nbytes + v.voxel_of.nbytes + v.num_points.nbytes + v.coords.nbytes
+        sizes.append((pts.nbytes, out))
     floor_bufs = [(np.empty_like(pts), np.empty(out // 4 + 1, dtype=np.float32))
                   for pts, (_, out) in zip(frames, sizes)]
 
@@ -278,15 +279,15 @@ def main(argv: list[str] | None = None) -> int:
                 ("  the same, alone in a loop in a fresh process", med["numpy alone"],
                  flt["numpy alone"])]
         if spconv[0] is not None:
-            rows += [("spconv PointToVoxel + point_features", med["spconv+features"],
+            rows += [("spconv PointToVoxel + point_rows", med["spconv+features"],
                       flt["spconv+features"]),
                      ("  of which spconv PointToVoxel", med["spconv only"], None),
-                     ("  of which point_features (NumPy)", med["features only"], None)]
+                     ("  of which point_rows (NumPy)", med["features only"], None)]
         if numba[0] is not None:
-            rows += [("numba voxelizer + point_features", med["numba+features"],
+            rows += [("numba voxelizer + point_rows", med["numba+features"],
                       flt["numba+features"]),
                      ("  of which the numba voxelizer", med["numba only"], None),
-                     ("  of which point_features (NumPy)", med["features only (numba)"], None)]
+                     ("  of which point_rows (NumPy)", med["features only (numba)"], None)]
         rows.append(("memory floor (copy points + write output once)", med["floor"],
                      flt["floor"]))
         for name, ms, f in rows:

@@ -8,7 +8,7 @@ a slot if the voxel has none and fewer than `config.max_voxels` are open (else d
 and append the point if its voxel holds fewer than T = `config.max_points_per_voxel`. One
 compiled loop, O(N) per call: the output buffers and the grid are allocated once, when the
 voxelizer is made, and only the grid cells a call touched are reset after it. Feed its output to
-`yolo3d.model.voxelize.point_features(voxels4, num_points)` to get the same (V, T, 7) features
+`yolo3d.model.voxelize.point_rows(voxels4, num_points)` to get the same (P, 7) point features
 as `yolo3d.model.voxelize.voxelize`.
 
 It finds the same voxels as the project's voxelizer (`yolo3d.model.voxelize.voxelize`), with the
@@ -100,7 +100,7 @@ def make_numba_voxelizer(config):
 
     points (N, 4) float32 x, y, z, r (any (N, >=4) numeric array is converted; extra columns are
     ignored). Returns voxels4 (V, T, 4) float32 (slots at and past num_points[v] hold leftovers
-    of earlier calls, which `point_features` ignores), coords (V, 3) int32 (z, y, x) and
+    of earlier calls, which `point_rows` ignores), coords (V, 3) int32 (z, y, x) and
     num_points (V,) int32 in 1..T, with V <= config.max_voxels, voxels in order of first
     appearance. The outputs are views of buffers that the next call overwrites: copy them to
     keep them. Not thread-safe (one call at a time per voxelizer). The first call compiles

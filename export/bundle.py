@@ -3,7 +3,7 @@
     bundles/NAME/
         model.json          manifest: config, input contract, graphs with SHA-256, versions,
                             training summary (server/bundle.py reads and verifies it)
-        vfe.onnx            fp32   voxels (N, T, 7), num_points (N,) -> features (N, C)
+        vfe.onnx            fp32   points (P, 7), voxel_of (P,), num_points (N,) -> features (N, C)
         vfe.openvino.onnx   fp32   the same VFE in the ops OpenVINO's reader takes (the fp32
                                    vfe entry's "openvino" alternative; onnx_export.VOXEL_MAX_OPS)
         3dnet.onnx          fp32   features (N, C), coords (N, 3) -> head (1, A*(8+K+D), H', W')
@@ -95,7 +95,7 @@ def calibration_inputs(vfe_path: Path, data: Path, config: Config, frames: int) 
     from yolo3d.model import kitti
     from yolo3d.model.ground import level_points
     from yolo3d.model.voxelize import voxelize
-    from yolo3d.server.pipeline import graph_session
+    from yolo3d.server.pipeline import graph_session, vfe_inputs
 
     data = Path(data)
     split = data / "ImageSets" / "train.txt"
@@ -109,7 +109,7 @@ def calibration_inputs(vfe_path: Path, data: Path, config: Config, frames: int) 
     for fid in ids:
         points = kitti.read_velodyne(kitti.FramePaths(data, fid).velodyne)
         v = voxelize(level_points(points, config)[0], config)
-        features = vfe.run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
+        features = vfe.run(None, vfe_inputs(v))[0]
         feeds.append({"features": features, "coords": v.coords})
     return feeds
 
@@ -219,7 +219,7 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
             for precision, graphs in files.items()
         },
         "io": {
-            "vfe": {"inputs": {"voxels": ["N", config.max_points_per_voxel, config.point_features],
+            "vfe": {"inputs": {"points": ["P", config.point_features], "voxel_of": ["P"],
                                "num_points": ["N"]},
                     "outputs": {"features": ["N", config.fln_out]}},
             "3dnet": {"inputs": {"features": ["N", config.fln_out], "coords": ["N", 3]},

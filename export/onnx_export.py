@@ -1,6 +1,7 @@
 """PyTorch -> the two ONNX graphs the service runs.
 
-    vfe.onnx    voxels (N, T, 7) float32, num_points (N,) int32  ->  features (N, C) float32
+    vfe.onnx    points (P, 7) float32, voxel_of (P,) int64, num_points (N,) int32
+                ->  features (N, C) float32
                 (and vfe.openvino.onnx, the same function in the ops OpenVINO reads)
     3dnet.onnx  features (N, C) float32, coords (N, 3) int32 (z, y, x) -> head (1, A*(8+K+D), H', W')
 
@@ -46,80 +47,80 @@ VOXEL_MAX_OPS = ("ScatterND", "ScatterElements")
 
 
 def export_vfe(model: Yolo3D, path: Path, voxel_max: str = "ScatterND") -> None:
-    """The FLN as vfe.onnx, computed on the real points only.
+    """The FLN as vfe.onnx: the real points (P, 7), each one's voxel (P,) int64 and num_points
+    (N,) int32 (only its length is read: the voxels) -> features (N, C).
 
-    A voxel holds T slots and on a KITTI frame about 4 of `fast`'s 16 are real, so the graph
-    first gathers the real points (NonZero of the slot mask) and runs every per-point layer on
-    them: a quarter of the rows of the padded tensor. A layer is one Gemm over the points,
+    The voxelizer hands over the points that got a slot, not the padded (N, T, 7) tensor, so
+    no op runs over empty slots or first has to find the real ones (on a KITTI frame about 4
+    of `fast`'s 16 slots are real). A layer is one Gemm over the points,
     relu(x @ W_x + (pooled @ W_p + b)[voxel]): BatchNorm folded into W and b, the concatenation
     [point, pooled] never built ([x, p] @ W = x @ W_x + p @ W_p, the second term once per voxel
     and gathered back to its points as the Gemm's C, so no separate Add runs over the points).
     Each max over a voxel's points is a scatter with reduction 'max' into a zero (N, width) map
     (the values are ReLU outputs, >= 0, and every voxel has a point): `voxel_max` picks the
     op, ScatterND (rows; for onnxruntime's CPU and CUDA EPs) or ScatterElements (a flat
-    element index; for OpenVINO), see VOXEL_MAX_OPS."""
+    element index; for OpenVINO), see VOXEL_MAX_OPS.
+
+    The last layer's output is wanted only as its max over each voxel, and adding a
+    per-voxel constant and ReLU both preserve order, so max_p relu(x_p @ W_x + c_v) =
+    relu(max_p (x_p @ W_x) + c_v), exactly in floating point too (rounding is monotone): its
+    max is taken over x @ W_x alone (into a -inf map) and c_v is added per voxel, which spares
+    the gather of c_v back to the points and an Add over them."""
     if voxel_max not in VOXEL_MAX_OPS:
         raise ValueError(f"voxel_max must be one of {VOXEL_MAX_OPS}, got {voxel_max!r}")
     cfg = model.config
     fln = model.fln.eval()
-    t = cfg.max_points_per_voxel
-    inits = [
-        onnx.numpy_helper.from_array(np.arange(t, dtype=np.int64)[None], "slots"),
-        helper.make_tensor("axis1", TensorProto.INT64, [1], [1]),
-        helper.make_tensor("flat", TensorProto.INT64, [1], [-1]),
-        helper.make_tensor("rows_by_feat", TensorProto.INT64, [2], [-1, cfg.point_features]),
-        helper.make_tensor("t_slots", TensorProto.INT64, [], [t]),
-    ]
+    inits = [helper.make_tensor("axis1", TensorProto.INT64, [1], [1])]
     nodes = [
-        helper.make_node("Cast", ["num_points"], ["num64"], to=TensorProto.INT64),
-        helper.make_node("Unsqueeze", ["num64", "axis1"], ["num_col"]),  # (N, 1)
-        helper.make_node("Less", ["slots", "num_col"], ["mask"]),  # (N, T)
-        helper.make_node("Reshape", ["mask", "flat"], ["mask_flat"]),
-        helper.make_node("NonZero", ["mask_flat"], ["where2"]),  # (1, P)
-        helper.make_node("Reshape", ["where2", "flat"], ["where"]),  # (P,)
-        helper.make_node("Reshape", ["voxels", "rows_by_feat"], ["slots_flat"]),  # (N*T, 7)
-        helper.make_node("Gather", ["slots_flat", "where"], ["x0"], axis=0),  # (P, 7)
-        helper.make_node("Div", ["where", "t_slots"], ["voxel_of"]),  # (P,)
         helper.make_node("Unsqueeze", ["voxel_of", "axis1"], ["voxel_col"]),  # (P, 1)
-        helper.make_node("Shape", ["num_points"], ["n1"]),
+        helper.make_node("Shape", ["num_points"], ["n1"]),  # [N]
     ]
 
-    def linear(name: str, x: str, layer, pooled: str | None) -> str:
-        """relu(x @ W + b) over the points, (P, in) -> (P, out); with pooled (N, in2), the
-        input is [x, pooled of the point's voxel]."""
+    def weights(name: str, layer, pooled: bool) -> tuple[str, str, str | None]:
+        """The layer's folded (W_x, b, W_p) as initializers; W_p None for a layer whose input
+        is the point alone (pooled False: the first)."""
         w, b = _folded(layer)
-        if pooled is None:
-            inits.extend([onnx.numpy_helper.from_array(w, f"{name}_w"),
+        if not pooled:
+            inits.extend([onnx.numpy_helper.from_array(w, f"{name}_wx"),
                           onnx.numpy_helper.from_array(b, f"{name}_b")])
-            nodes.append(helper.make_node("Gemm", [x, f"{name}_w", f"{name}_b"], [f"{name}_pre"]))
-        else:
-            k = w.shape[0] // 2  # input = [point half, pooled half], equal widths
-            inits.extend([onnx.numpy_helper.from_array(w[:k], f"{name}_wx"),
-                          onnx.numpy_helper.from_array(w[k:], f"{name}_wp"),
-                          onnx.numpy_helper.from_array(b, f"{name}_b")])
+            return f"{name}_wx", f"{name}_b", None
+        k = w.shape[0] // 2  # input = [point half, pooled half], equal widths
+        inits.extend([onnx.numpy_helper.from_array(w[:k], f"{name}_wx"),
+                      onnx.numpy_helper.from_array(w[k:], f"{name}_wp"),
+                      onnx.numpy_helper.from_array(b, f"{name}_b")])
+        return f"{name}_wx", f"{name}_b", f"{name}_wp"
+
+    def linear(name: str, x: str, layer, pooled: str | None) -> str:
+        """relu(x @ W_x + b) over the points, (P, in) -> (P, out); with pooled (N, in2), b is
+        pooled @ W_p + b of the point's voxel."""
+        wx, b, wp = weights(name, layer, pooled is not None)
+        if wp is not None:
             nodes.extend([
-                helper.make_node("Gemm", [pooled, f"{name}_wp", f"{name}_b"],
-                                 [f"{name}_vox"]),  # (N, out)
+                helper.make_node("Gemm", [pooled, wp, b], [f"{name}_vox"]),  # (N, out)
                 helper.make_node("Gather", [f"{name}_vox", "voxel_of"], [f"{name}_back"], axis=0),
-                helper.make_node("Gemm", [x, f"{name}_wx", f"{name}_back"], [f"{name}_pre"]),
             ])
-        nodes.append(helper.make_node("Relu", [f"{name}_pre"], [f"{name}_out"]))
+            b = f"{name}_back"
+        nodes.extend([helper.make_node("Gemm", [x, wx, b], [f"{name}_pre"]),
+                      helper.make_node("Relu", [f"{name}_pre"], [f"{name}_out"])])
         return f"{name}_out"
 
     flat_index: dict[int, str] = {}  # ScatterElements: one element index per width
 
-    def max_per_voxel(name: str, x: str, width: int, out: str) -> str:
-        """x (P, width) >= 0 -> out (N, width), the max over each voxel's points."""
+    def max_per_voxel(name: str, x: str, width: int, out: str, start: float = 0.0) -> str:
+        """x (P, width) -> out (N, width), the max over each voxel's points, reduced into a map
+        filled with `start` (0 for ReLU outputs, -inf otherwise)."""
         inits.append(helper.make_tensor(f"{name}_width", TensorProto.INT64, [1], [width]))
         nodes.extend([
             helper.make_node("Concat", ["n1", f"{name}_width"], [f"{name}_shape"], axis=0),
-            helper.make_node("ConstantOfShape", [f"{name}_shape"], [f"{name}_zeros"],
-                             value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
+            helper.make_node("ConstantOfShape", [f"{name}_shape"], [f"{name}_start"],
+                             value=helper.make_tensor("start", TensorProto.FLOAT, [1], [start])),
         ])
         if voxel_max == "ScatterND":
-            nodes.append(helper.make_node("ScatterND", [f"{name}_zeros", "voxel_col", x], [out],
+            nodes.append(helper.make_node("ScatterND", [f"{name}_start", "voxel_col", x], [out],
                                           reduction="max"))
             return out
+        if not flat_index:
+            inits.append(helper.make_tensor("flat", TensorProto.INT64, [1], [-1]))
         if width not in flat_index:  # element (p, j) goes to voxel_of[p] * width + j
             inits.extend([helper.make_tensor(f"w{width}", TensorProto.INT64, [], [width]),
                           onnx.numpy_helper.from_array(np.arange(width, dtype=np.int64)[None],
@@ -132,26 +133,33 @@ def export_vfe(model: Yolo3D, path: Path, voxel_max: str = "ScatterND") -> None:
             ])
             flat_index[width] = f"index{width}"
         nodes.extend([
-            helper.make_node("Reshape", [f"{name}_zeros", "flat"], [f"{name}_zeros1"]),
+            helper.make_node("Reshape", [f"{name}_start", "flat"], [f"{name}_start1"]),
             helper.make_node("Reshape", [x, "flat"], [f"{name}_x1"]),
-            helper.make_node("ScatterElements", [f"{name}_zeros1", flat_index[width],
+            helper.make_node("ScatterElements", [f"{name}_start1", flat_index[width],
                                                  f"{name}_x1"], [f"{name}_max1"], axis=0,
                              reduction="max"),
             helper.make_node("Reshape", [f"{name}_max1", f"{name}_shape"], [out]),
         ])
         return out
 
-    x, pooled = "x0", None
+    x, pooled = "points", None
     for i, vfe in enumerate(fln.vfes):
         x = linear(f"vfe{i}", x, vfe.fc, pooled)
         pooled = max_per_voxel(f"vfe{i}", x, vfe.fc.linear.out_features, f"vfe{i}_max")
-    x = linear("fc", x, fln.fc, pooled)
-    max_per_voxel("fc", x, cfg.fln_out, "features")
+    wx, b, wp = weights("fc", fln.fc, pooled=True)
+    nodes.extend([
+        helper.make_node("MatMul", [x, wx], ["fc_point"]),  # (P, C)
+        helper.make_node("Gemm", [pooled, wp, b], ["fc_vox"]),  # (N, C)
+    ])
+    max_per_voxel("fc", "fc_point", cfg.fln_out, "fc_max", start=float("-inf"))
+    nodes.extend([helper.make_node("Add", ["fc_max", "fc_vox"], ["fc_pre"]),
+                  helper.make_node("Relu", ["fc_pre"], ["features"])])
     for i, node in enumerate(nodes):
         node.name = f"vfe/{i:02d}_{node.op_type}"
     graph = helper.make_graph(
         nodes, "vfe",
-        [helper.make_tensor_value_info("voxels", TensorProto.FLOAT, ["N", t, cfg.point_features]),
+        [helper.make_tensor_value_info("points", TensorProto.FLOAT, ["P", cfg.point_features]),
+         helper.make_tensor_value_info("voxel_of", TensorProto.INT64, ["P"]),
          helper.make_tensor_value_info("num_points", TensorProto.INT32, ["N"])],
         [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["N", cfg.fln_out])],
         inits)

@@ -6,7 +6,8 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-BUNDLE_FORMAT = "yolo3d-bundle-1"
+# 2: the VFE takes the voxels' points (P, 7) and their voxel (P,), not the padded (N, T, 7).
+BUNDLE_FORMAT = "yolo3d-bundle-2"
 MANIFEST = "model.json"
 GRAPHS = ("vfe", "3dnet")
 

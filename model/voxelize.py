@@ -31,7 +31,8 @@ Policies (docs/voxelizer.md gives the reasons):
 - Output order. Voxels are sorted by their linear index (z, y, x): deterministic and the same for
   any order of the input points.
 - Features. Per kept point: x, y, z, r and x - vx, y - vy, z - vz, the offsets from the centroid
-  of the points kept in that voxel (after sampling). Slots past `num_points` are all zero.
+  of the points kept in that voxel (after sampling), one row per kept point (`Voxels.points`);
+  in the padded form (`Voxels.point_features`) slots past `num_points` are all zero.
 """
 from __future__ import annotations
 
@@ -56,23 +57,33 @@ _ROW = np.dtype((np.void, 7 * 4))
 class Voxels:
     """The voxels of one cloud, and what happened to its points.
 
-    point_features (V, T, 7) float32, the VFE's input (as `point_features()` computes them):
-    x, y, z, r, x - vx, y - vy, z - vz per point in a slot, zero past num_points; num_points
-    (V,) int32 in 1..T; coords (V, 3) int32 voxel indices (z, y, x), sorted by linear index
-    z * H * W + y * W + x.
+    points (P, 7) float32: the features of every point that got a slot, x, y, z, r, x - vx,
+    y - vy, z - vz, grouped by voxel in slot order (voxel 0's num_points[0] points, then voxel
+    1's, ...); voxel_of (P,) int64, the voxel of each row (non-decreasing); num_points (V,)
+    int32 in 1..T, summing to P; coords (V, 3) int32 voxel indices (z, y, x), sorted by linear
+    index z * H * W + y * W + x. The VFE graph reads points, voxel_of and num_points as they
+    are; `point_features` is the padded (V, T, 7) form the torch model trains on.
 
     Of the points: `points_kept` are the finite ones inside the range (the service's
     `points.kept`); `points_in_voxels` are those of them that got a slot, after the T cut and
     the voxel cap.
     """
 
-    point_features: np.ndarray
+    points: np.ndarray
+    voxel_of: np.ndarray
     num_points: np.ndarray
     coords: np.ndarray
+    slots_per_voxel: int  # T
     points_received: int  # rows of the input
     points_nonfinite: int  # dropped: NaN or Inf in x, y, z or r
     points_kept: int  # finite and inside the range
     voxels_before_cap: int  # non-empty voxels before max_voxels applied
+
+    @property
+    def point_features(self) -> np.ndarray:
+        """(V, T, 7) float32: `points` in their voxels' slots, zero past num_points. Built anew
+        on each access (the service never asks for it; a training batch asks once)."""
+        return _padded(self.points, self.num_points, self.slots_per_voxel)
 
     @property
     def num_voxels(self) -> int:
@@ -104,8 +115,9 @@ class Voxels:
 def voxelize(points: np.ndarray, config: Config) -> Voxels:
     """points (N, >=4) x, y, z, r (LiDAR frame; extra columns ignored) -> Voxels.
 
-    Output shapes: point_features (V, T, 7) float32, num_points (V,) int32, coords (V, 3) int32
-    (z, y, x) with V <= config.max_voxels and T = config.max_points_per_voxel. The same cloud, in any row
+    Output shapes: points (P, 7) float32 and voxel_of (P,) int64, num_points (V,) int32,
+    coords (V, 3) int32 (z, y, x) with V <= config.max_voxels and P <= V * T, T =
+    config.max_points_per_voxel (Voxels says how they relate). The same cloud, in any row
     order, gives bit-identical output. Raises ValueError for anything but a 2-D numeric array
     with at least 4 columns.
     """
@@ -151,10 +163,13 @@ def voxelize(points: np.ndarray, config: Config) -> Voxels:
     # Freed before the features allocate the output: a smaller peak lets the allocator reuse
     # the same pages frame after frame instead of returning them and faulting them back in.
     del inside, key, order, key_sorted, keep, starts
+    rows, voxel_of = _features(kept, num)
     return Voxels(
-        point_features=_features(kept, num, t),
+        points=rows,
+        voxel_of=voxel_of,
         num_points=num.astype(np.int32),
         coords=coords,
+        slots_per_voxel=t,
         points_received=n,
         points_nonfinite=nonfinite,
         points_kept=m,
@@ -162,12 +177,14 @@ def voxelize(points: np.ndarray, config: Config) -> Voxels:
     )
 
 
-def point_features(voxels4: np.ndarray, num_points: np.ndarray) -> np.ndarray:
-    """Padded points (V, T, 4) x, y, z, r + num_points (V,) -> the 7 features (V, T, 7) float32.
+def point_rows(voxels4: np.ndarray, num_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Padded points (V, T, 4) x, y, z, r + num_points (V,) -> (rows (P, 7) float32, the 7
+    features of each point in a slot, grouped by voxel; voxel_of (P,) int64): the form of
+    Voxels.points and Voxels.voxel_of.
 
-    Slots at and past num_points[v] are ignored on input (they may hold anything) and zero on
-    output. This is the feature step of `voxelize`, exposed for voxels grouped elsewhere (the
-    benchmark applies it to spconv's output to compare like with like).
+    Slots at and past num_points[v] are ignored (they may hold anything). This is the feature
+    step of `voxelize`, exposed for voxels grouped elsewhere (the benchmark applies it to
+    spconv's and a compiled voxelizer's output to compare like with like).
     """
     voxels4 = np.ascontiguousarray(voxels4, dtype=np.float32)
     if voxels4.ndim != 3 or voxels4.shape[2] != 4:
@@ -176,9 +193,15 @@ def point_features(voxels4: np.ndarray, num_points: np.ndarray) -> np.ndarray:
     num = np.asarray(num_points).astype(np.int64)
     if num.shape != (v,) or (v and (num.min() < 1 or num.max() > t)):
         raise ValueError(f"num_points must be ({v},) with values in 1..{t}")
-    valid = _slot_mask(num, t)
-    kept = voxels4.reshape(-1).view(np.complex128)[valid]
-    return _features(kept, num, t, valid)
+    kept = voxels4.reshape(-1).view(np.complex128)[_slot_mask(num, t)]
+    return _features(kept, num)
+
+
+def point_features(voxels4: np.ndarray, num_points: np.ndarray) -> np.ndarray:
+    """Padded points (V, T, 4) x, y, z, r + num_points (V,) -> the 7 features (V, T, 7) float32,
+    as point_rows computes them, in their slots; zero past num_points."""
+    rows, _ = point_rows(voxels4, num_points)
+    return _padded(rows, num_points, voxels4.shape[1])
 
 
 # ---- stages ------------------------------------------------------------------------------
@@ -419,51 +442,59 @@ def _slot_mask(num: np.ndarray, t: int) -> np.ndarray:
     return np.take(table, num, axis=0).reshape(-1)
 
 
-def _features(kept: np.ndarray, num: np.ndarray, t: int, valid: np.ndarray | None = None
-              ) -> np.ndarray:
-    """Kept points (K,) as items, grouped by voxel in slot order, num (V,) with sum K -> (V, T, 7).
+def _features(kept: np.ndarray, num: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Kept points (K,) as items, grouped by voxel in slot order, num (V,) with sum K ->
+    (rows (K, 7) float32, the 7 features of each point; voxel_of (K,) int64).
 
-    valid (V * T,) bool, which slots hold a point, when the caller has it already. Everything is
-    computed on the K kept points; the output is zeroed and the K rows are written into it by one
-    boolean assignment. Few and small temporaries: fresh pages cost more here than arithmetic.
+    Few and small temporaries: fresh pages cost more here than arithmetic.
     """
     v = len(num)
     k = len(kept)
     # The output first, below the temporaries: freeing those at the end then leaves a free
     # block the allocator keeps for the next frame rather than returning it to the system.
-    out = np.empty((v, t, 7), dtype=np.float32)
+    rows = np.empty(k * 7 + 1, dtype=np.float32)
     pts = _items_as_points(kept)
-    voxel_of = np.repeat(np.arange(v), num)
+    voxel_of = np.repeat(np.arange(v, dtype=np.int64), num)
     # bincount sums in float64, each voxel's points in slot order.
     centroid = np.zeros((v, 4), dtype=np.float32)
     for axis in range(3):
         centroid[:, axis] = np.bincount(voxel_of, pts[:, axis], v) / num
     offsets = np.take(centroid.reshape(-1).view(np.complex128), voxel_of)
-    del voxel_of
     off = offsets.view(np.float32)
     np.subtract(pts.reshape(-1), off, out=off)
 
     # Each 7-float row is written as two 16-byte items: floats 4..7 from [x - vx, y - vy,
     # z - vz, *], whose last float spills into the next row (or the spare float at the end),
     # then floats 0..3 from [x, y, z, r], which overwrite the spill.
-    rows = np.empty(k * 7 + 1, dtype=np.float32)
     np.ndarray((k,), np.complex128, rows, offset=16, strides=(28,))[...] = offsets
     del offsets, off
     np.ndarray((k,), np.complex128, rows, offset=0, strides=(28,))[...] = kept
+    return rows[:-1].reshape(k, 7), voxel_of
+
+
+def _padded(rows: np.ndarray, num: np.ndarray, t: int, valid: np.ndarray | None = None
+            ) -> np.ndarray:
+    """rows (K, 7) float32 grouped by voxel in slot order, num (V,) with sum K -> (V, T, 7)
+    float32, zero past num. valid (V * T,) bool, which slots hold a point, when the caller
+    has it already."""
+    out = np.empty((len(num), t, 7), dtype=np.float32)
+    if valid is None:
+        valid = _slot_mask(np.asarray(num, dtype=np.int64), t)
     # A 28-byte void item is one whole row: the assignment copies the points of a voxel as one
     # run, into zeros (a memset is cheaper than gathering a zero row into every pad slot).
-    if valid is None:
-        valid = _slot_mask(num, t)
     out.reshape(-1).view(np.uint8).fill(0)  # a byte fill is a memset; a float32 fill is not
-    out.reshape(-1).view(_ROW)[valid] = rows[:-1].view(_ROW)
+    rows = np.ascontiguousarray(rows, dtype=np.float32)
+    out.reshape(-1).view(_ROW)[valid] = rows.view(_ROW).reshape(-1)
     return out
 
 
 def _empty(t: int, received: int, nonfinite: int) -> Voxels:
     return Voxels(
-        point_features=np.zeros((0, t, 7), dtype=np.float32),
+        points=np.zeros((0, 7), dtype=np.float32),
+        voxel_of=np.zeros(0, dtype=np.int64),
         num_points=np.zeros(0, dtype=np.int32),
         coords=np.zeros((0, 3), dtype=np.int32),
+        slots_per_voxel=t,
         points_received=received,
         points_nonfinite=nonfinite,
         points_kept=0,

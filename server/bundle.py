@@ -81,7 +81,9 @@ def load_bundle(path: Path | str | None = None) -> Bundle:
         raise BundleError(f"{manifest_path} is not readable JSON: {e}") from None
     if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
         got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
-        raise BundleError(f"{manifest_path}: format {got!r}, expected {BUNDLE_FORMAT!r}")
+        hint = (" (a bundle of an older yolo3d: export its checkpoint again with `yolo3d export`)"
+                if isinstance(got, str) and got.startswith("yolo3d-bundle-") else "")
+        raise BundleError(f"{manifest_path}: format {got!r}, expected {BUNDLE_FORMAT!r}{hint}")
     try:
         config = Config.from_dict(manifest["config"])
     except (KeyError, TypeError, ValueError) as e:

@@ -125,6 +125,12 @@ def resolve_runtime(provider: str, precision: str, bundle: Bundle,
     return runtime_candidates(provider, precision, bundle, available)[0]
 
 
+def vfe_inputs(vox: Voxels) -> dict[str, np.ndarray]:
+    """The VFE graph's inputs, as the voxelizer hands them over: points (P, 7) float32,
+    voxel_of (P,) int64, num_points (V,) int32."""
+    return {"points": vox.points, "voxel_of": vox.voxel_of, "num_points": vox.num_points}
+
+
 def graph_session(path, graph: str, provider: str = "cpu", precision: str = "fp32",
                   threads: int | None = None):
     """An onnxruntime session of one of a bundle's graphs ("vfe" or "3dnet") on `provider`
@@ -308,8 +314,8 @@ class Pipeline:
                               labels)
 
     def _features(self, vox: Voxels) -> np.ndarray:
-        """vfe.onnx: point features (V, T, 7) + num_points (V,) -> voxel features (V, C)."""
-        return self._vfe.run(None, {"voxels": vox.point_features, "num_points": vox.num_points})[0]
+        """vfe.onnx: the voxels' points (P, 7) -> voxel features (V, C)."""
+        return self._vfe.run(None, vfe_inputs(vox))[0]
 
     def _head(self, vox: Voxels, features: np.ndarray) -> np.ndarray:
         """3dnet.onnx: voxel features (V, C) + coords (V, 3) -> head (1, A*(8+K+D), H', W')."""

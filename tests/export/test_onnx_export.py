@@ -1,6 +1,8 @@
 """The exported graphs compute what the PyTorch model computes (onnxruntime CPU EP)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import onnx
 import pytest
@@ -12,7 +14,7 @@ from yolo3d.model import kitti
 from yolo3d.model.config import get_config
 from yolo3d.model.networks import Yolo3D, with_batch_index
 from yolo3d.model.voxelize import voxelize
-from yolo3d.server.pipeline import graph_session
+from yolo3d.server.pipeline import graph_session, vfe_inputs
 
 
 def _torch_head(model, v):
@@ -40,8 +42,7 @@ def exported(kitti_root, tmp_path_factory):
 
 def _ort_head(sessions, v, vfe=0):
     """The head through vfe.onnx (vfe=0) or vfe.openvino.onnx (vfe=2) and 3dnet.onnx."""
-    features = sessions[vfe].run(None, {"voxels": v.point_features,
-                                        "num_points": v.num_points})[0]
+    features = sessions[vfe].run(None, vfe_inputs(v))[0]
     return sessions[1].run(None, {"features": features, "coords": v.coords})[0]
 
 
@@ -82,7 +83,7 @@ def test_both_vfe_graphs_compute_the_torch_features(exported):
             ref = model.fln(torch.from_numpy(v.point_features),
                             torch.from_numpy(v.num_points.astype(np.int64))).numpy()
         for sess in (sessions[0], sessions[2]):
-            out = sess.run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
+            out = sess.run(None, vfe_inputs(v))[0]
             assert out.shape == ref.shape == (len(v.coords), cfg.fln_out)
             np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
 
@@ -108,8 +109,9 @@ def test_edge_sizes(exported, n):
         v = voxelize(pts, cfg)
         assert len(v.coords) == cfg.max_voxels
     else:
-        v = type(v)(v.point_features[:n], v.num_points[:n], v.coords[:n], v.points_received,
-                    v.points_nonfinite, v.points_kept, v.voxels_before_cap)
+        p = int(v.num_points[:n].sum())  # the points of the first n voxels
+        v = dataclasses.replace(v, points=v.points[:p], voxel_of=v.voxel_of[:p],
+                                num_points=v.num_points[:n], coords=v.coords[:n])
     ref = _torch_head(model, v)
     for vfe in (0, 2):
         out = _ort_head(sessions, v, vfe)

@@ -109,6 +109,20 @@ def test_matches_a_loop_over_points_from_the_documented_policy():
             assert not v.point_features[i, n:].any()
 
 
+@pytest.mark.parametrize("frame", SAMPLE_IDS)
+def test_the_points_are_the_padded_slots_row_by_row(kitti_root, frame):
+    """What the VFE graph reads (points, voxel_of) and what the torch model trains on
+    (point_features) are the same points in the same order."""
+    cfg = get_config("fast")
+    v = voxelize(read_velodyne(FramePaths(kitti_root, frame).velodyne), cfg)
+    filled = np.arange(cfg.max_points_per_voxel)[None, :] < v.num_points[:, None]
+    assert v.points.dtype == np.float32 and v.points.flags.c_contiguous
+    assert v.voxel_of.dtype == np.int64 and len(v.points) == v.points_in_voxels
+    assert np.array_equal(v.points, v.point_features[filled])
+    assert np.array_equal(v.voxel_of, np.nonzero(filled)[0])
+    assert not v.point_features[~filled].any()
+
+
 def test_order_of_input_points_does_not_matter():
     rng = np.random.default_rng(0)
     pts = np.column_stack([rng.uniform(0, 4, 500), rng.uniform(-2, 2, 500),
@@ -295,6 +309,7 @@ def test_empty_cloud_and_cloud_out_of_range():
                 cloud([[-1.0, 0.0, 0.0, 0.5], [80.0, 0.0, 0.0, 0.5], [10.0, 0.0, 5.0, 0.5]])):
         v = voxelize(pts, cfg)
         assert v.point_features.shape == (0, t, 7) and v.point_features.dtype == np.float32
+        assert v.points.shape == (0, 7) and v.voxel_of.shape == (0,)
         assert v.num_points.shape == (0,) and v.num_points.dtype == np.int32
         assert v.coords.shape == (0, 3) and v.coords.dtype == np.int32
         assert v.points_received == len(pts) and v.points_out_of_range == len(pts)

@@ -64,6 +64,9 @@ def test_a_changed_byte_is_refused(copy):
     (lambda p: (p / MANIFEST).write_text("{not json"), "not readable JSON"),
     (lambda p: (p / MANIFEST).write_bytes(b"\xff\xfe\x00"), "not readable JSON"),
     (lambda p: _write(p, {**_manifest(p), "format": "other-1"}), "format 'other-1'"),
+    (lambda p: _write(p, {**_manifest(p), "format": "yolo3d-bundle-1"}),  # its VFE took (N, T, 7)
+     r"format 'yolo3d-bundle-1', expected 'yolo3d-bundle-2' \(a bundle of an older yolo3d: "
+     r"export its checkpoint again"),
     (lambda p: _write(p, [1, 2]), "format"),
     (lambda p: _write(p, {**_manifest(p), "config": {**_manifest(p)["config"], "bogus": 1}}),
      "config is not valid"),
