@@ -2,9 +2,11 @@
 
     .venv/bin/python benchmarks/bench_vfe.py [--graph OLD.onnx ...] [--rounds 30]
     git show 1eafc9f:server/bundles/default/vfe.onnx > /tmp/vfe_padded.onnx   # the padded input
-    PYTHONPATH=. OV_ENV/bin/python benchmarks/bench_vfe.py --provider openvino
+    git show 9e10bc3:server/bundles/default/vfe.openvino.onnx > /tmp/vfe_openvino.onnx
+        # the same function as vfe.onnx in ops OpenVINO's reader takes (ScatterElements 'max')
+    PYTHONPATH=. OV_ENV/bin/python benchmarks/bench_vfe.py --provider openvino --graph /tmp/vfe_openvino.onnx
 
-The shipped bundle's vfe.onnx and vfe.openvino.onnx, plus any --graph, on the three real KITTI
+The shipped bundle's vfe.onnx, plus any --graph, on the three real KITTI
 frames of samples/ voxelized as the service does; every (graph, threads) pair runs once per
 frame per round, in an order that rotates from round to round, so they share the machine's
 state. Median ms per frame, after a warm-up round. The features are checked against the first
@@ -56,8 +58,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=30)
     args = ap.parse_args()
     bundle = load_bundle(args.model)
-    graphs = {"vfe.onnx": bundle.graph("fp32", "vfe"),
-              "vfe.openvino.onnx": bundle.graph("fp32", "vfe", "openvino")}
+    graphs = {"vfe.onnx": bundle.graph("fp32", "vfe")}
     graphs.update({Path(g).name: Path(g) for g in args.graph})
     pipe = Pipeline(bundle, provider="cpu")
     voxels = [pipe.prepare(kitti.read_velodyne(SAMPLES / f"{i:06d}.bin")).voxels for i in range(3)]

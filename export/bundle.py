@@ -4,8 +4,6 @@
         model.json          manifest: config, input contract, graphs with SHA-256, versions,
                             training summary (server/bundle.py reads and verifies it)
         vfe.onnx            fp32   points (P, 7), voxel_of (P,), num_points (N,) -> features (N, C)
-        vfe.openvino.onnx   fp32   the same VFE in the ops OpenVINO's reader takes (the fp32
-                                   vfe entry's "openvino" alternative; onnx_export.VOXEL_MAX_OPS)
         3dnet.onnx          fp32   features (N, C), coords (N, 3) -> head (1, A*(8+K+D), H', W')
         vfe.fp16.onnx       fp16 weights and arithmetic, float32 inputs and outputs (for CUDA)
         3dnet.fp16.onnx
@@ -184,7 +182,7 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
     say = print if progress else (lambda *a, **k: None)
 
     say(f"[1/{len(steps)}] exporting the fp32 graphs")
-    vfe, net, vfe_openvino = export_graphs(model, out)
+    vfe, net = export_graphs(model, out)
     files = {"fp32": {"vfe": vfe, "3dnet": net}}
     for i, precision in enumerate(steps[1:], start=2):
         say(f"[{i}/{len(steps)}] {precision}")
@@ -200,7 +198,6 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
     for precision, graphs in files.items():
         for graph, path in graphs.items():
             written.setdefault(path, (graph, precision))
-    written[vfe_openvino] = ("vfe", "fp32")
     for path, (graph, precision) in written.items():
         _set_metadata(path, config, graph, precision)
         onnx.checker.check_model(str(path), full_check=True)
@@ -232,8 +229,6 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
         "training": training_summary(state),
         "checkpoint_sha256": sha256(Path(checkpoint)),
     }
-    manifest["graphs"]["fp32"]["vfe"]["openvino"] = {"file": vfe_openvino.name,
-                                                      "sha256": sha256(vfe_openvino)}
     path = out / MANIFEST
     path.write_text(json.dumps(manifest, indent=2) + "\n")
     say(f"wrote {path}")

@@ -2,7 +2,6 @@
 
     vfe.onnx    points (P, 7) float32, voxel_of (P,) int64, num_points (N,) int32
                 ->  features (N, C) float32
-                (and vfe.openvino.onnx, the same function in the ops OpenVINO reads)
     3dnet.onnx  features (N, C) float32, coords (N, 3) int32 (z, y, x) -> head (1, A*(8+K+D), H', W')
 
 N is a dynamic axis. The scatter into the bird's-eye view happens inside 3dnet.onnx, and in a
@@ -26,7 +25,7 @@ from onnx import TensorProto, helper
 from yolo3d.model.config import Config
 from yolo3d.model.networks import Yolo3D
 
-OPSET = 18  # ScatterND 'add' (16+), ScatterElements 'max' and Split's num_outputs (18)
+OPSET = 18  # ScatterND 'add' (16+) and 'max' (18), Split's num_outputs (18)
 
 
 def _folded(layer) -> tuple[np.ndarray, np.ndarray]:
@@ -39,14 +38,7 @@ def _folded(layer) -> tuple[np.ndarray, np.ndarray]:
     return w.astype(np.float32), b.detach().numpy().astype(np.float32)
 
 
-# How vfe.onnx takes the max over each voxel's points. onnxruntime's CPU EP runs ScatterND's
-# 'max' (whole rows) about 5x faster than ScatterElements' (element by element, with an index per
-# element); OpenVINO's ONNX reader refuses ScatterND with any reduction but 'none', and runs
-# ScatterElements' 'max' well. So the VFE is written twice, differing in that op alone.
-VOXEL_MAX_OPS = ("ScatterND", "ScatterElements")
-
-
-def export_vfe(model: Yolo3D, path: Path, voxel_max: str = "ScatterND") -> None:
+def export_vfe(model: Yolo3D, path: Path) -> None:
     """The FLN as vfe.onnx: the real points (P, 7), each one's voxel (P,) int64 and num_points
     (N,) int32 (only its length is read: the voxels) -> features (N, C).
 
@@ -56,18 +48,17 @@ def export_vfe(model: Yolo3D, path: Path, voxel_max: str = "ScatterND") -> None:
     relu(x @ W_x + (pooled @ W_p + b)[voxel]): BatchNorm folded into W and b, the concatenation
     [point, pooled] never built ([x, p] @ W = x @ W_x + p @ W_p, the second term once per voxel
     and gathered back to its points as the Gemm's C, so no separate Add runs over the points).
-    Each max over a voxel's points is a scatter with reduction 'max' into a zero (N, width) map
-    (the values are ReLU outputs, >= 0, and every voxel has a point): `voxel_max` picks the
-    op, ScatterND (rows; for onnxruntime's CPU and CUDA EPs) or ScatterElements (a flat
-    element index; for OpenVINO), see VOXEL_MAX_OPS.
+    Each max over a voxel's points is a ScatterND with reduction 'max' (whole rows) into a zero
+    (N, width) map (the values are ReLU outputs, >= 0, and every voxel has a point).
+    onnxruntime's CPU kernel for it is about 5x faster than ScatterElements' (element by
+    element); OpenVINO's ONNX reader refuses it, so the OpenVINO runtime runs this graph on
+    onnxruntime's CPU EP (server/pipeline.py; docs/performance.md measures both).
 
     The last layer's output is wanted only as its max over each voxel, and adding a
     per-voxel constant and ReLU both preserve order, so max_p relu(x_p @ W_x + c_v) =
     relu(max_p (x_p @ W_x) + c_v), exactly in floating point too (rounding is monotone): its
     max is taken over x @ W_x alone (into a -inf map) and c_v is added per voxel, which spares
     the gather of c_v back to the points and an Add over them."""
-    if voxel_max not in VOXEL_MAX_OPS:
-        raise ValueError(f"voxel_max must be one of {VOXEL_MAX_OPS}, got {voxel_max!r}")
     cfg = model.config
     fln = model.fln.eval()
     inits = [helper.make_tensor("axis1", TensorProto.INT64, [1], [1])]
@@ -104,8 +95,6 @@ def export_vfe(model: Yolo3D, path: Path, voxel_max: str = "ScatterND") -> None:
                       helper.make_node("Relu", [f"{name}_pre"], [f"{name}_out"])])
         return f"{name}_out"
 
-    flat_index: dict[int, str] = {}  # ScatterElements: one element index per width
-
     def max_per_voxel(name: str, x: str, width: int, out: str, start: float = 0.0) -> str:
         """x (P, width) -> out (N, width), the max over each voxel's points, reduced into a map
         filled with `start` (0 for ReLU outputs, -inf otherwise)."""
@@ -114,31 +103,8 @@ def export_vfe(model: Yolo3D, path: Path, voxel_max: str = "ScatterND") -> None:
             helper.make_node("Concat", ["n1", f"{name}_width"], [f"{name}_shape"], axis=0),
             helper.make_node("ConstantOfShape", [f"{name}_shape"], [f"{name}_start"],
                              value=helper.make_tensor("start", TensorProto.FLOAT, [1], [start])),
-        ])
-        if voxel_max == "ScatterND":
-            nodes.append(helper.make_node("ScatterND", [f"{name}_start", "voxel_col", x], [out],
-                                          reduction="max"))
-            return out
-        if not flat_index:
-            inits.append(helper.make_tensor("flat", TensorProto.INT64, [1], [-1]))
-        if width not in flat_index:  # element (p, j) goes to voxel_of[p] * width + j
-            inits.extend([helper.make_tensor(f"w{width}", TensorProto.INT64, [], [width]),
-                          onnx.numpy_helper.from_array(np.arange(width, dtype=np.int64)[None],
-                                                       f"columns{width}")])
-            nodes.extend([
-                helper.make_node("Mul", ["voxel_col", f"w{width}"], [f"row_start{width}"]),
-                helper.make_node("Add", [f"row_start{width}", f"columns{width}"],
-                                 [f"index2d{width}"]),
-                helper.make_node("Reshape", [f"index2d{width}", "flat"], [f"index{width}"]),
-            ])
-            flat_index[width] = f"index{width}"
-        nodes.extend([
-            helper.make_node("Reshape", [f"{name}_start", "flat"], [f"{name}_start1"]),
-            helper.make_node("Reshape", [x, "flat"], [f"{name}_x1"]),
-            helper.make_node("ScatterElements", [f"{name}_start1", flat_index[width],
-                                                 f"{name}_x1"], [f"{name}_max1"], axis=0,
+            helper.make_node("ScatterND", [f"{name}_start", "voxel_col", x], [out],
                              reduction="max"),
-            helper.make_node("Reshape", [f"{name}_max1", f"{name}_shape"], [out]),
         ])
         return out
 
@@ -321,27 +287,23 @@ def export_3dnet(model: Yolo3D, path: Path) -> None:
 
 
 class ExportedGraphs(NamedTuple):
-    """The files export_graphs wrote: the two graphs, and the VFE again for OpenVINO."""
+    """The files export_graphs wrote."""
 
     vfe: Path
     net: Path
-    vfe_openvino: Path
 
 
 def export_graphs(model: Yolo3D, out_dir: Path) -> ExportedGraphs:
-    """Write vfe.onnx, vfe.openvino.onnx (the same function, its per-voxel max in the op
-    OpenVINO reads: VOXEL_MAX_OPS) and 3dnet.onnx into out_dir, check them fully."""
+    """Write vfe.onnx and 3dnet.onnx into out_dir, check them fully."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = model.eval()
-    files = ExportedGraphs(out_dir / "vfe.onnx", out_dir / "3dnet.onnx",
-                           out_dir / "vfe.openvino.onnx")
+    files = ExportedGraphs(out_dir / "vfe.onnx", out_dir / "3dnet.onnx")
     with torch.no_grad(), warnings.catch_warnings():
         # The TorchScript exporter is deprecated since torch 2.9 but is the one that exports
         # these graphs with a dynamic N; its notice would bury the command's own output.
         warnings.filterwarnings("ignore", category=DeprecationWarning)
-        export_vfe(model, files.vfe, voxel_max="ScatterND")
-        export_vfe(model, files.vfe_openvino, voxel_max="ScatterElements")
+        export_vfe(model, files.vfe)
         export_3dnet(model, files.net)
     for p in files:
         onnx.checker.check_model(str(p), full_check=True)

@@ -52,14 +52,10 @@ class Bundle:
     def precisions(self) -> tuple[str, ...]:
         return tuple(self.manifest["graphs"])
 
-    def graph(self, precision: str, graph: str, provider: str | None = None) -> Path:
-        """Path of `graph` ("vfe" or "3dnet") in the `precision` variant, or of its alternative
-        for `provider` where the manifest lists one (the fp32 VFE has one for "openvino",
-        whose reader lacks an op the other runtimes run fastest: onnx_export.VOXEL_MAX_OPS)."""
+    def graph(self, precision: str, graph: str) -> Path:
+        """Path of `graph` ("vfe" or "3dnet") in the `precision` variant."""
         try:
-            entry = self.manifest["graphs"][precision][graph]
-            alternative = entry.get(provider)
-            return self.path / (alternative if isinstance(alternative, dict) else entry)["file"]
+            return self.path / self.manifest["graphs"][precision][graph]["file"]
         except KeyError:
             raise BundleError(f"bundle {self.path} has no {precision} {graph} graph; it has "
                               f"{', '.join(self.precisions)}") from None
@@ -95,11 +91,6 @@ def load_bundle(path: Path | str | None = None) -> Bundle:
         for graph in GRAPHS:
             listed = entry.get(graph) if isinstance(entry, dict) else None
             _check_graph_file(path, manifest_path, precision, graph, listed)
-            # and the alternatives some runtimes take in its place ({"openvino": {file, sha256}})
-            for runtime, alternative in listed.items():
-                if isinstance(alternative, dict):
-                    _check_graph_file(path, manifest_path, precision, f"{graph} ({runtime})",
-                                      alternative)
     return Bundle(path, manifest, config, hashlib.sha256(raw).hexdigest())
 
 

@@ -8,7 +8,8 @@ Torch-free: onnxruntime and the NumPy core only.
 
 Runtimes (`provider`):
     "cuda"      onnxruntime's CUDA EP; precision fp16 when the bundle has it, else fp32
-    "openvino"  the OpenVINO EP (package onnxruntime-openvino) on the CPU, bf16 by default
+    "openvino"  the OpenVINO EP (package onnxruntime-openvino) on the CPU, bf16 by default;
+                the VFE graph runs on the CPU EP of the same package (Pipeline._open)
     "cpu"       the default CPU EP, fp32 (or the bundle's int8 graphs)
     "auto"      the first of those that this onnxruntime build offers
 """
@@ -140,8 +141,7 @@ def graph_session(path, graph: str, provider: str = "cpu", precision: str = "fp3
     'max', which onnxruntime's CPU kernel splits between threads with no guard on the rows it
     reduces into, so two threads would now and then lose a point of a voxel cut by their
     split (seen: a score off by 3e-4); and its small ops ran slower on two threads than on
-    one (docs/performance.md). OpenVINO keeps `threads`: its graph reduces in ScatterElements
-    over a flat index, which it does not split."""
+    one (docs/performance.md)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -195,8 +195,13 @@ class Pipeline:
 
     def _open(self, provider: str, precision: str, threads: int | None) -> None:
         graph_precision = "fp32" if precision == "bf16" else precision
-        files = {g: self.bundle.graph(graph_precision, g, provider) for g in ("vfe", "3dnet")}
-        vfe = graph_session(files["vfe"], "vfe", provider, precision, threads)
+        files = {g: self.bundle.graph(graph_precision, g) for g in ("vfe", "3dnet")}
+        # OpenVINO's ONNX reader refuses the VFE's ScatterND 'max', and that graph is a few
+        # small scatters and gathers, which onnxruntime's own CPU kernels run about twice as
+        # fast as OpenVINO runs the same function in ops it reads (docs/performance.md): on
+        # the OpenVINO runtime the VFE runs on the CPU EP beside it, 3dnet on OpenVINO.
+        vfe_provider = "cpu" if provider == "openvino" else provider
+        vfe = graph_session(files["vfe"], "vfe", vfe_provider, precision, threads)
         net = graph_session(files["3dnet"], "3dnet", provider, precision, threads)
         self.provider, self.precision, self.graph_files = provider, precision, files
         self._vfe, self._net = vfe, net

@@ -64,11 +64,8 @@ def test_manifest_describes_the_model(bundle_dir):
 def test_every_graph_carries_the_config(bundle_dir):
     manifest = json.loads((bundle_dir / "model.json").read_text())
     files = {e["file"]: (g, p) for p, gs in manifest["graphs"].items() for g, e in gs.items()}
-    openvino = manifest["graphs"]["fp32"]["vfe"]["openvino"]
-    assert sha256(bundle_dir / openvino["file"]) == openvino["sha256"]
-    files[openvino["file"]] = ("vfe", "fp32")
     assert set(files) == {"vfe.onnx", "3dnet.onnx", "vfe.fp16.onnx", "3dnet.fp16.onnx",
-                          "3dnet.int8.onnx", "vfe.openvino.onnx"}
+                          "3dnet.int8.onnx"}
     for file, (graph, _) in files.items():
         m = onnx.load(str(bundle_dir / file))
         meta = {p.key: p.value for p in m.metadata_props}

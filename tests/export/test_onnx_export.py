@@ -34,15 +34,14 @@ def exported(kitti_root, tmp_path_factory):
     for pts in clouds:  # train-mode passes move BatchNorm's statistics off their defaults
         _torch_head(model, voxelize(pts, cfg))
     model.eval()
-    vfe, net, vfe_openvino = export_graphs(model, tmp_path_factory.mktemp("bundle"))
-    sessions = [graph_session(p, g) for p, g in ((vfe, "vfe"), (net, "3dnet"),
-                                                  (vfe_openvino, "vfe"))]
-    return model, cfg, clouds, (vfe, net, vfe_openvino), sessions
+    vfe, net = export_graphs(model, tmp_path_factory.mktemp("bundle"))
+    sessions = [graph_session(vfe, "vfe"), graph_session(net, "3dnet")]
+    return model, cfg, clouds, (vfe, net), sessions
 
 
-def _ort_head(sessions, v, vfe=0):
-    """The head through vfe.onnx (vfe=0) or vfe.openvino.onnx (vfe=2) and 3dnet.onnx."""
-    features = sessions[vfe].run(None, vfe_inputs(v))[0]
+def _ort_head(sessions, v):
+    """The head through vfe.onnx and 3dnet.onnx."""
+    features = sessions[0].run(None, vfe_inputs(v))[0]
     return sessions[1].run(None, {"features": features, "coords": v.coords})[0]
 
 
@@ -66,26 +65,26 @@ def _reductions(path) -> set[tuple[str, str]]:
             for n in onnx.load(str(path)).graph.node if n.op_type.startswith("Scatter")}
 
 
-def test_each_vfe_takes_its_max_in_the_op_its_runtime_runs(exported):
-    *_, (vfe, net, vfe_openvino), _ = exported
+def test_the_vfe_takes_its_max_in_row_wise_scatters(exported):
+    *_, (vfe, net), _ = exported
     # onnxruntime's CPU EP: row-wise ScatterND max, ~5x faster than ScatterElements' (docs)
     assert _reductions(vfe) == {("ScatterND", "max")}
-    # OpenVINO's ONNX reader refuses ScatterND with any reduction but 'none'
-    assert _reductions(vfe_openvino) == {("ScatterElements", "max")}
     assert all(r == "none" for op, r in _reductions(net) if op == "ScatterND")
+    # nothing in it runs over the padded slots: its inputs are the real points
+    inputs = {i.name: i for i in onnx.load(str(vfe)).graph.input}
+    assert list(inputs) == ["points", "voxel_of", "num_points"]
 
 
-def test_both_vfe_graphs_compute_the_torch_features(exported):
+def test_the_vfe_graph_computes_the_torch_features(exported):
     model, cfg, clouds, _, sessions = exported
     for pts in clouds:
         v = voxelize(pts, cfg)
         with torch.no_grad():
             ref = model.fln(torch.from_numpy(v.point_features),
                             torch.from_numpy(v.num_points.astype(np.int64))).numpy()
-        for sess in (sessions[0], sessions[2]):
-            out = sess.run(None, vfe_inputs(v))[0]
-            assert out.shape == ref.shape == (len(v.coords), cfg.fln_out)
-            np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+        out = sessions[0].run(None, vfe_inputs(v))[0]
+        assert out.shape == ref.shape == (len(v.coords), cfg.fln_out)
+        np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
 
 
 def test_head_parity_on_real_frames(exported):
@@ -113,7 +112,6 @@ def test_edge_sizes(exported, n):
         v = dataclasses.replace(v, points=v.points[:p], voxel_of=v.voxel_of[:p],
                                 num_points=v.num_points[:n], coords=v.coords[:n])
     ref = _torch_head(model, v)
-    for vfe in (0, 2):
-        out = _ort_head(sessions, v, vfe)
-        assert out.shape == (1, cfg.head_channels, *cfg.output_grid) and np.isfinite(out).all()
-        assert np.allclose(out, ref, rtol=1e-4, atol=1e-4)
+    out = _ort_head(sessions, v)
+    assert out.shape == (1, cfg.head_channels, *cfg.output_grid) and np.isfinite(out).all()
+    assert np.allclose(out, ref, rtol=1e-4, atol=1e-4)

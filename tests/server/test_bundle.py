@@ -31,11 +31,8 @@ def test_shipped_bundle_loads():
     assert b.precisions == ("fp32", "fp16")
     assert b.hash == sha256(DEFAULT_BUNDLE / MANIFEST)[:16]
     assert b.graph("fp32", "3dnet").name == "3dnet.onnx"
-    # OpenVINO takes the VFE written in the ops its reader knows; the rest take vfe.onnx.
-    assert b.graph("fp32", "vfe", "openvino").name == "vfe.openvino.onnx"
-    assert b.graph("fp32", "vfe", "cpu").name == b.graph("fp32", "vfe").name == "vfe.onnx"
-    assert b.graph("fp32", "3dnet", "openvino").name == "3dnet.onnx"
-    assert b.graph("fp16", "vfe", "openvino").name == "vfe.fp16.onnx"
+    assert b.graph("fp32", "vfe").name == "vfe.onnx"
+    assert b.graph("fp16", "vfe").name == "vfe.fp16.onnx"
     with pytest.raises(BundleError, match="no bf16"):
         b.graph("bf16", "vfe")
 
@@ -74,14 +71,8 @@ def test_a_changed_byte_is_refused(copy):
                                                     "voxel_size": [0.3, 0.2, 0.4]}}),
      "config is not valid"),
     (lambda p: (p / "vfe.onnx").unlink(), "vfe graph 'vfe.onnx' is missing"),
-    (lambda p: (p / "vfe.openvino.onnx").unlink(),
-     r"fp32 vfe \(openvino\) graph 'vfe.openvino.onnx' is missing"),
-    (lambda p: (p / "vfe.openvino.onnx").write_bytes(b"\x08\x07"),
-     "vfe.openvino.onnx does not match its manifest"),
-    (lambda p: _write(p, {**_manifest(p), "graphs": {"fp32": {
-        **_manifest(p)["graphs"]["fp32"], "vfe": {**_manifest(p)["graphs"]["fp32"]["vfe"],
-                                                 "openvino": {"file": "vfe.openvino.onnx"}}}}}),
-     r"lacks its vfe \(openvino\) graph or its sha256"),
+    (lambda p: (p / "vfe.fp16.onnx").write_bytes(b"\x08\x07"),
+     "vfe.fp16.onnx does not match its manifest"),
     (lambda p: _write(p, {**_manifest(p), "graphs": {}}), "no fp32 graphs"),
     (lambda p: _write(p, {**_manifest(p), "graphs": {"fp32": {"vfe": {"file": "vfe.onnx"}}}}),
      "lacks its vfe graph or its sha256"),

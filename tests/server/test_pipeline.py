@@ -87,6 +87,28 @@ def test_the_vfe_runs_on_one_thread_whatever_was_asked(cloud):
         np.testing.assert_array_equal(again.scores, first.scores)
 
 
+def test_on_openvino_the_vfe_runs_on_the_cpu_ep(monkeypatch, pipeline, cloud):
+    # OpenVINO's reader refuses the VFE's ScatterND 'max', and onnxruntime's own kernels run
+    # that graph about twice as fast (docs/performance.md): only 3dnet goes to OpenVINO.
+    import onnxruntime as ort
+
+    from yolo3d.server import pipeline as module
+
+    asked, real = {}, module.graph_session
+
+    def recording(path, graph, provider="cpu", precision="fp32", threads=None):
+        asked[graph] = (provider, path.name)
+        return real(path, graph, "cpu", "fp32", threads)  # no OpenVINO EP on this machine
+
+    monkeypatch.setattr(ort, "get_available_providers", lambda: [OV, CPU])
+    monkeypatch.setattr(module, "graph_session", recording)
+    p = Pipeline(provider="openvino", precision="bf16")
+    assert asked == {"vfe": ("cpu", "vfe.onnx"), "3dnet": ("openvino", "3dnet.onnx")}
+    assert p.runtime == "OpenVINOExecutionProvider bf16"
+    np.testing.assert_array_equal(p.detect(cloud).detections.scores,
+                                  pipeline.detect(cloud).detections.scores)
+
+
 def test_prepare_then_finish_is_run(pipeline, cloud):
     options = pipeline.options()
     prepared = pipeline.prepare(cloud)
