@@ -32,6 +32,7 @@ from yolo3d.model import kitti
 from yolo3d.model.config import get_config
 from yolo3d.model.networks import Yolo3D, scatter_to_bev, with_batch_index
 from yolo3d.model.voxelize import voxelize
+from yolo3d.server.pipeline import vfe_inputs
 
 SAMPLES = Path(__file__).resolve().parents[1] / "samples" / "kitti"
 
@@ -51,7 +52,7 @@ def bench_preset(preset: str, runs: int) -> dict[str, float]:
     torch.manual_seed(0)
     model = Yolo3D(cfg).eval()
     folder = Path(tempfile.mkdtemp())
-    vfe_path, net_path, _ = export_graphs(model, folder)
+    vfe_path, net_path = export_graphs(model, folder)
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     vfe = ort.InferenceSession(str(vfe_path), so, providers=["CPUExecutionProvider"])
@@ -60,7 +61,7 @@ def bench_preset(preset: str, runs: int) -> dict[str, float]:
     v = voxelize(points, cfg)
     tv, tn = torch.from_numpy(v.point_features), torch.from_numpy(v.num_points.astype(np.int64))
     tc = torch.from_numpy(with_batch_index(v.coords, 0))
-    features = vfe.run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
+    features = vfe.run(None, vfe_inputs(v))[0]
     tf = torch.from_numpy(features)
 
     def torch_net():
@@ -69,8 +70,7 @@ def bench_preset(preset: str, runs: int) -> dict[str, float]:
     with torch.inference_mode():
         out = {
             "torch vfe": _median_ms(lambda: model.fln(tv, tn), runs),
-            "ort vfe": _median_ms(lambda: vfe.run(None, {"voxels": v.point_features,
-                                                         "num_points": v.num_points}), runs),
+            "ort vfe": _median_ms(lambda: vfe.run(None, vfe_inputs(v)), runs),
             "torch 3dnet": _median_ms(torch_net, runs),
             "ort 3dnet": _median_ms(lambda: net.run(None, {"features": features,
                                                            "coords": v.coords}), runs),
@@ -87,7 +87,7 @@ def bench_grid(preset: str, runs: int) -> dict[str, float]:
     torch.manual_seed(0)
     model = Yolo3D(cfg).eval()
     folder = Path(tempfile.mkdtemp())
-    vfe_path, net_path, _ = export_graphs(model, folder)
+    vfe_path, net_path = export_graphs(model, folder)
     w, h, d = cfg.grid_size
     buffer = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():
@@ -103,7 +103,7 @@ def bench_grid(preset: str, runs: int) -> dict[str, float]:
     vfe = ort.InferenceSession(str(vfe_path), providers=["CPUExecutionProvider"])
     points = kitti.read_velodyne(SAMPLES / "training" / "velodyne" / "000001.bin")
     v = voxelize(points, cfg)
-    features = vfe.run(None, {"voxels": v.point_features, "num_points": v.num_points})[0]
+    features = vfe.run(None, vfe_inputs(v))[0]
     c = cfg.fln_out
 
     def host_grid():

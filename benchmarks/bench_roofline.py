@@ -20,7 +20,7 @@ The floor is the larger of the two; ratio = measured / floor. What each stage mu
 | stage | bytes | FLOPs |
 | --- | --- | --- |
 | parse | read the body's N x 16 bytes, write N x 16 | - |
-| voxelize | read the points once, write the voxels once (V x T x 7 floats + counts, coords) | - |
+| voxelize | read the points once, write the voxels once (P x 7 floats and P voxel indices, counts, coords) | - |
 | vfe | read its input, write its output, and each layer's per-point output written and read once (P real points) | 2 x MACs of every layer on the P real points (the pooled halves on the V voxels) |
 | 3dnet | every layer's output written and read once, the weights read once | 2 x MACs: the first conv on the V voxels only (the graph's sparse front), the rest dense |
 | decode+NMS | read the head once | - |
@@ -123,7 +123,7 @@ def stage_work(pipe: Pipeline, points: np.ndarray, vox) -> dict[str, tuple[float
     """{stage: (bytes, flops)} that a frame's stages cannot avoid (the module docstring)."""
     cfg = pipe.config
     n = len(points)
-    v, t = vox.num_voxels, cfg.max_points_per_voxel
+    v = vox.num_voxels
     p = vox.points_in_voxels
     widths = (cfg.point_features, *cfg.vfe_widths)
     vfe_flops, vfe_act = 0.0, 0.0
@@ -135,7 +135,8 @@ def stage_work(pipe: Pipeline, points: np.ndarray, vox) -> dict[str, tuple[float
     a, c = widths[-1], cfg.fln_out
     vfe_flops += 2 * (p * (a // 2) * c + v * (a // 2) * c)
     vfe_act += 2 * p * c * F32
-    vfe_bytes = v * t * cfg.point_features * F32 + v * 4 + v * c * F32 + vfe_act
+    # in: the points (P, 7) float32, their voxel (P,) int64 and num_points (V,) int32
+    vfe_bytes = p * cfg.point_features * F32 + p * 8 + v * 4 + v * c * F32 + vfe_act
 
     layers = [r for r in layer_table(cfg) if not r.name.startswith(("vfe", "fln", "scatter"))]
     net_flops, net_bytes = 0.0, 0.0
@@ -152,7 +153,7 @@ def stage_work(pipe: Pipeline, points: np.ndarray, vox) -> dict[str, tuple[float
     head = cfg.head_channels * int(np.prod(cfg.output_grid)) * F32
     return {
         "parse": (2 * n * 16, 0.0),
-        "voxelize": (n * 16 + v * t * 7 * F32 + v * (4 + 12), 0.0),
+        "voxelize": (n * 16 + p * (7 * F32 + 8) + v * (4 + 12), 0.0),
         "vfe": (vfe_bytes, vfe_flops),
         "3dnet": (net_bytes, net_flops),
         "decode_nms": (head, 0.0),
