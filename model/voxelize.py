@@ -472,14 +472,11 @@ def _features(kept: np.ndarray, num: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return rows[:-1].reshape(k, 7), voxel_of
 
 
-def _padded(rows: np.ndarray, num: np.ndarray, t: int, valid: np.ndarray | None = None
-            ) -> np.ndarray:
+def _padded(rows: np.ndarray, num: np.ndarray, t: int) -> np.ndarray:
     """rows (K, 7) float32 grouped by voxel in slot order, num (V,) with sum K -> (V, T, 7)
-    float32, zero past num. valid (V * T,) bool, which slots hold a point, when the caller
-    has it already."""
+    float32, zero past num."""
     out = np.empty((len(num), t, 7), dtype=np.float32)
-    if valid is None:
-        valid = _slot_mask(np.asarray(num, dtype=np.int64), t)
+    valid = _slot_mask(np.asarray(num, dtype=np.int64), t)
     # A 28-byte void item is one whole row: the assignment copies the points of a voxel as one
     # run, into zeros (a memset is cheaper than gathering a zero row into every pad slot).
     out.reshape(-1).view(np.uint8).fill(0)  # a byte fill is a memset; a float32 fill is not
