@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The shipped model (docs/MODEL_CARD.md): the synthetic-only model fine-tuned on all 92 real
 # KITTI frames of ../shared/kitti_real with 300 synthetic frames mixed into every batch (half
-# and half), ground-truth sampling, direction bins and heights from the road (recipe.json):
-# the 'mixed' recipe of benchmarks/real_kfold.py, 12 epochs of 38 steps. The exact commands of
-# the committed run (made in runs/final_mixed of a clone, 2026-12-17, niced beside other runs);
-# rerun it after a stop and --resume continues where it stopped.
+# and half), ground-truth sampling, direction bins, heights from the road and a 3DNet without
+# the fast preset's last pool (output stride 4; recipe.json): the 'stride4' recipe of
+# benchmarks/real_kfold.py, 12 epochs of 38 steps. The exact commands of the committed run (made
+# in runs/final_stride4 of a clone, 2026-12-18, niced beside other runs); rerun it after a stop
+# and --resume continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 R=runs/default_fast
