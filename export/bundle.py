@@ -178,6 +178,7 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
     model, config, state = model_from_checkpoint(Path(checkpoint))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    earlier = _listed_files(out / MANIFEST)  # an export into the folder of an earlier one
     steps = ["fp32 graphs"] + [p for p in precisions if p != "fp32"]
     say = print if progress else (lambda *a, **k: None)
 
@@ -232,7 +233,30 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
     path = out / MANIFEST
     path.write_text(json.dumps(manifest, indent=2) + "\n")
     say(f"wrote {path}")
+    # The earlier export's graphs that this one does not list (an int8 variant not asked for
+    # again, a graph an older format had) would otherwise lie in the folder, and in every image
+    # built from it, unread; files the earlier manifest did not list are never touched.
+    for stale in sorted(earlier - _listed_files(path)):
+        (out / stale).unlink(missing_ok=True)
+        say(f"removed {out / stale}: the earlier export's, not part of this bundle")
     return path
+
+
+def _listed_files(manifest: Path) -> set[str]:
+    """Every graph file a manifest lists (any format: entries are searched for "file" keys
+    at any depth); empty when there is none or it does not parse."""
+    try:
+        graphs = json.loads(manifest.read_text()).get("graphs", {})
+    except (OSError, ValueError, AttributeError):
+        return set()
+    found, todo = set(), [graphs]
+    while todo:
+        item = todo.pop()
+        if isinstance(item, dict):
+            if isinstance(item.get("file"), str) and Path(item["file"]).name == item["file"]:
+                found.add(item["file"])
+            todo.extend(item.values())
+    return found
 
 
 def _ort_version() -> str | None:

@@ -193,6 +193,21 @@ def test_export_command(tmp_path, capsys):
                  str(tmp_path / "d")]) == 2
 
 
+def test_an_export_over_an_earlier_one_removes_the_graphs_it_no_longer_lists(tmp_path):
+    out = tmp_path / "b"
+    export_bundle(CHECKPOINT, out, precisions=("fp32", "fp16"))
+    # as a format-1 bundle listed its OpenVINO VFE, nested in the fp32 vfe entry
+    manifest = json.loads((out / "model.json").read_text())
+    manifest["graphs"]["fp32"]["vfe"]["openvino"] = {"file": "vfe.openvino.onnx", "sha256": "0"}
+    (out / "model.json").write_text(json.dumps(manifest))
+    (out / "vfe.openvino.onnx").write_bytes(b"old graph")
+    (out / "NOTES.txt").write_text("the user's own")  # listed by no manifest: kept
+    export_bundle(CHECKPOINT, out, precisions=("fp32",))
+    left = {p.name for p in out.iterdir()}
+    assert left == {"model.json", "vfe.onnx", "3dnet.onnx", "NOTES.txt"}
+    assert load_bundle(out).precisions == ("fp32",)
+
+
 def test_export_reads_the_checkpoint_without_the_training_loop(tmp_path):
     """export needs a checkpoint's network and config, not training: it must not load
     yolo3d.model.train.loop (and what that drags in: the dataset, the loss, the evaluation)."""
