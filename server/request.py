@@ -184,6 +184,12 @@ async def read_upload(request: Request, settings: Settings) -> Upload:
         except MultiPartException as e:
             raise ClientError(400, f"malformed multipart body: {e.message}") from None
         try:
+            # A misspelt part ("calb") must not silently mean "no calib", as an unknown query
+            # parameter is refused, and the schema lists these two parts only.
+            unknown = [k for k in form.keys() if k not in ("points", "calib")]
+            if unknown:
+                raise ClientError(400, f"multipart body: unknown part {unknown[0]!r}; the parts "
+                                       "are 'points' (the cloud) and 'calib' (optional)")
             points = form.get("points")
             if points is None or isinstance(points, str):
                 raise ClientError(400, "multipart body needs a file part named 'points'")

@@ -151,14 +151,15 @@ def api_schema(server_url):
     def flatmap_body(context, body):
         """A /v1/detect body: schemathesis' own (one time in three), or one that gets past the
         parser. Only bodies the schema accepts are replaced (points, and calib if present, are
-        binary; other parts are allowed, and dropped), so a negative body stays negative. The
+        binary, and no other part: the server refuses one), so a negative body stays negative. The
         query is not known here: the rows have 4 columns mostly, which matches a case's
         point_dims or is a 400."""
         if context.operation is None or context.operation.path != "/v1/detect":
             return st.just(body)
         if isinstance(body, Binary):
             ours = CLOUDS.map(Binary)
-        elif (isinstance(body, dict) and isinstance(body.get("points"), Binary)
+        elif (isinstance(body, dict) and set(body) <= {"points", "calib"}
+              and isinstance(body.get("points"), Binary)
               and isinstance(body.get("calib", Binary(b"")), Binary)):
             parts = {"points": CLOUDS.map(Binary)}
             if "calib" in body:
