@@ -236,7 +236,7 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
     # The earlier export's graphs that this one does not list (an int8 variant not asked for
     # again, a graph an older format had) would otherwise lie in the folder, and in every image
     # built from it, unread; files the earlier manifest did not list are never touched.
-    for stale in sorted(earlier - _listed_files(path)):
+    for stale in sorted(earlier - {f.name for graphs in files.values() for f in graphs.values()}):
         (out / stale).unlink(missing_ok=True)
         say(f"removed {out / stale}: the earlier export's, not part of this bundle")
     return path
