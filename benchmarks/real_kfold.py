@@ -62,6 +62,13 @@ def _finer(layers: tuple) -> list:
 RECIPES["stride4"] = {**RECIPES["mixed"],
                       "config": {**RECIPES["mixed"]["config"],
                                  "net_layers": _finer(get_config("fast").net_layers)}}
+# The stride-4 head at about the stride-8 head's cost: the fast preset's own body, then one 'up'
+# layer back to stride 4 whose output meets the body's stride-4 map (a neck, as SECOND and
+# PointPillars have); the head reads both. On the mixed row, like stride4.
+RECIPES["neck"] = {**RECIPES["mixed"],
+                   "config": {**RECIPES["mixed"]["config"],
+                              "net_layers": [*map(list, get_config("fast").net_layers),
+                                             ["up", 64]]}}
 # Hard negatives (issue 16 item 6), a branch off the height row (its 128 steps, not mixed's
 # 456, to be measured in one session): the 16 most confident empty predictors of each frame
 # count again, twice as much (lambda_hard 2 against lambda_noobj 0.5).

@@ -13,7 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-# The 3DNet layers of thesis Table 4.1: ("conv", kernel, filters) or ("pool",). The last 1x1 conv
+# The 3DNet layers of thesis Table 4.1: ("conv", kernel, filters) or ("pool",); and ("up", filters),
+# not the thesis': a 2x2 stride-2 transposed conv back to the stride before the last unmatched
+# pool, its output concatenated with the body's map there (a skip, as YOLOv3's route, SECOND's and
+# PointPillars' necks): a fine head over a coarse body. The last 1x1 conv
 # (B * (8 + K + D) filters, no BN, no activation) is the head and is added by the network itself.
 PAPER_3DNET: tuple[tuple, ...] = (
     ("conv", 3, 64), ("conv", 3, 128), ("pool",),
@@ -186,6 +189,17 @@ class Config:
             raise ValueError("train.gt_min_points, gt_ground_min_points must be >= 1, "
                              "gt_ground_margin > 0, gt_max_ground_shift >= 0 and "
                              "0 <= gt_ground_percentile <= 100")
+        depth = 0
+        for layer in self.net_layers:
+            kind = layer[0] if layer else None
+            shape_ok = {"conv": len(layer) == 3, "pool": len(layer) == 1, "up": len(layer) == 2}
+            if kind not in shape_ok or not shape_ok[kind] or not all(
+                    isinstance(v, int) and v > 0 for v in layer[1:]):
+                raise ValueError(f"net_layers: {list(layer)} is not ['conv', kernel, filters], "
+                                 "['pool'] or ['up', filters]")
+            depth += {"conv": 0, "pool": 1, "up": -1}[kind]
+            if depth < 0:
+                raise ValueError("net_layers: an 'up' layer needs an earlier 'pool' to undo")
         if self.train.precision not in TRAIN_PRECISIONS:
             raise ValueError(f"train.precision must be one of {', '.join(TRAIN_PRECISIONS)}, "
                              f"got {self.train.precision!r}")
@@ -206,7 +220,8 @@ class Config:
 
     @property
     def output_stride(self) -> int:
-        return 2 ** sum(1 for layer in self.net_layers if layer[0] == "pool")
+        """Grid cells per head cell along x and y: 2 ** (pools - ups)."""
+        return 2 ** sum({"pool": 1, "up": -1}.get(layer[0], 0) for layer in self.net_layers)
 
     @property
     def output_grid(self) -> tuple[int, int]:

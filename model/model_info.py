@@ -35,12 +35,21 @@ def layer_table(config: Config) -> list[Layer]:
     w, h, _ = config.grid_size
     cin = config.bev_channels
     rows.append(Layer("scatter", "scatter to BEV", (cin, h, w), 0, 0))
-    conv = pool = 0
+    conv = pool = up = 0
+    skips = []
     for spec in config.net_layers:
         if spec[0] == "pool":
             pool += 1
+            skips.append(cin)
             h, w = h // 2, w // 2
             rows.append(Layer(f"maxpool{pool}", "maxpool 2x2/2", (cin, h, w), 0, 0))
+            continue
+        if spec[0] == "up":
+            up, cout = up + 1, spec[1]
+            h, w = h * 2, w * 2
+            rows.append(Layer(f"up{up}", "deconv 2x2/2 + skip", (cout + skips[-1], h, w),
+                              cin * cout * 4 + 2 * cout, h * w * cin * cout))
+            cin = cout + skips.pop()
             continue
         _, k, cout = spec
         conv += 1

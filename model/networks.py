@@ -135,22 +135,43 @@ def scatter_to_bev(features: torch.Tensor, coords: torch.Tensor, batch_size: int
     return flat.view(batch_size, h, w, c * d).permute(0, 3, 1, 2)
 
 
+class Up(nn.Module):
+    """A neck step ("up", F): a 2x2 stride-2 transposed conv + BN + LeakyReLU to F channels,
+    concatenated with the body's map at that finer stride (the skip)."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.deconv = nn.ConvTranspose2d(cin, cout, 2, stride=2, bias=False)
+        self.bn = nn.BatchNorm2d(cout, eps=1e-3, momentum=0.1)
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        """x (B, cin, H, W), skip (B, S, 2H, 2W) -> (B, cout + S, 2H, 2W)."""
+        up = nn.functional.leaky_relu(self.bn(self.deconv(x)), 0.1)
+        return torch.cat([up, skip], dim=1)
+
+
 class ThreeDNet(nn.Module):
     """YOLOv2-style CNN: thesis Table 4.1 layers from config.net_layers, then a 1x1 head."""
 
     def __init__(self, config: Config):
         super().__init__()
         layers: list[nn.Module] = []
-        cin = config.bev_channels
+        cin, skips = config.bev_channels, []
         for spec in config.net_layers:
             if spec[0] == "pool":
                 layers.append(nn.MaxPool2d(2, 2))
+                skips.append(cin)
+                continue
+            if spec[0] == "up":
+                layers.append(Up(cin, spec[1]))
+                cin = spec[1] + skips.pop()
                 continue
             _, k, cout = spec
             layers += [nn.Conv2d(cin, cout, k, padding=k // 2, bias=False),
                        nn.BatchNorm2d(cout, eps=1e-3, momentum=0.1),
                        nn.LeakyReLU(0.1, inplace=True)]
             cin = cout
+        # A Sequential, so checkpoints name the layers body.<index> whatever the kinds.
         self.body = nn.Sequential(*layers)
         self.head = nn.Conv2d(cin, config.head_channels, 1)
         # Start every objectness at 1 %: with thousands of empty predictors per object, an
@@ -160,7 +181,11 @@ class ThreeDNet(nn.Module):
 
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
         """grid (B, C*D, H, W) -> head (B, B_a*(8+K+D), H/s, W/s) float32."""
-        x = self.body(grid)
+        x, skips = grid, []
+        for layer in self.body:
+            if isinstance(layer, nn.MaxPool2d):
+                skips.append(x)  # the map an 'up' returns to
+            x = layer(x, skips.pop()) if isinstance(layer, Up) else layer(x)
         # The 1x1 head is a sliver of the cost, and box offsets and logits keep float32 there.
         with full_precision(x.device.type):
             return self.head(x if x.dtype == torch.float32 else x.float())  # no Cast in ONNX

@@ -281,14 +281,16 @@ def _load_init(model: nn.Module, config: Config, path: Path, device: torch.devic
                say: bool) -> None:
     """--init: the weights of another run's checkpoint (its optimiser, schedule and history
     stay behind). A checkpoint whose head lacks this run's direction bins gives every weight
-    but those new channels, which start afresh; one whose 3DNet differs only in its pools (an
-    output stride of 8 into one of 4) gives every weight, renumbered. Weights of another shape
+    but those new channels, which start afresh; one whose 3DNet differs only in its pools and
+    'up' layers (an output stride of 8 into one of 4) gives every weight, renumbered, and the
+    'up' layers it lacks start afresh. Weights of another shape
     (another preset) are a ValueError that says so."""
     state = load_checkpoint(path, device)
     weights = dict(state["model"])
     old = Config.from_dict(state["config"])
     renumbered = _renumber_body(weights, old, config)
     fresh = _widen_head(weights, old, config, model)
+    new_ups = _fresh_ups(weights, model)
     try:
         model.load_state_dict(weights)
     except RuntimeError as e:
@@ -301,6 +303,8 @@ def _load_init(model: nn.Module, config: Config, path: Path, device: torch.devic
         if renumbered:
             extra += (f"; its 3DNet had output stride {old.output_stride}, this one "
                       f"{config.output_stride} (the same convolutions, other pools)")
+        if new_ups:
+            extra += f"; its {new_ups} 'up' layer(s) start afresh"
         print(f"yolo3d train: starting from the weights of {path} (epoch {state['epoch']})"
               f"{extra}", file=sys.stderr)
 
@@ -336,6 +340,23 @@ def _renumber_body(weights: dict, old: Config, new: Config) -> bool:
     weights.clear()
     weights.update(renamed)
     return True
+
+
+def _fresh_ups(weights: dict, model: nn.Module) -> int:
+    """Give `weights` this model's own initial weights for every 'up' layer the checkpoint
+    lacks (a neck added to a body that had none), and for the head too where the neck changed
+    its width. -> how many layers were added."""
+    from yolo3d.model.networks import Up
+
+    own, added = model.state_dict(), 0
+    for name, module in model.named_modules():
+        if isinstance(module, Up) and not any(k.startswith(name + ".") for k in weights):
+            weights.update({k: v for k, v in own.items() if k.startswith(name + ".")})
+            added += 1
+    if added and weights["net.head.weight"].shape != own["net.head.weight"].shape:
+        # The head now reads the neck's channels, as many as the body gave it or not.
+        weights.update({k: v for k, v in own.items() if k.startswith("net.head.")})
+    return added
 
 
 def _widen_head(weights: dict, old: Config, new: Config, model: nn.Module) -> int:
