@@ -115,3 +115,25 @@ def test_edge_sizes(exported, n):
     out = _ort_head(sessions, v)
     assert out.shape == (1, cfg.head_channels, *cfg.output_grid) and np.isfinite(out).all()
     assert np.allclose(out, ref, rtol=1e-4, atol=1e-4)
+
+
+def test_a_neck_exports_and_keeps_parity(kitti_root, tmp_path):
+    """A 3DNet with an 'up' layer (a transposed conv and a concatenation with the body's
+    stride-4 map) exports behind the same sparse front and computes the torch head."""
+    cfg = get_config("fast")
+    cfg = cfg.replace(net_layers=cfg.net_layers + (("up", 64),))
+    torch.manual_seed(1)
+    model = Yolo3D(cfg).train()
+    clouds = [kitti.read_velodyne(kitti.FramePaths(kitti_root, f).velodyne) for f in SAMPLE_IDS]
+    for pts in clouds:
+        _torch_head(model, voxelize(pts, cfg))
+    model.eval()
+    vfe, net = export_graphs(model, tmp_path)
+    ops = {n.op_type for n in onnx.load(str(net)).graph.node}
+    assert {"ConvTranspose", "Concat"} <= ops
+    sessions = [graph_session(vfe, "vfe"), graph_session(net, "3dnet")]
+    for pts in clouds:
+        v = voxelize(pts, cfg)
+        ref, out = _torch_head(model, v), _ort_head(sessions, v)
+        assert out.shape == ref.shape == (1, cfg.head_channels, 100, 88)
+        assert np.linalg.norm(out - ref) / np.linalg.norm(ref) <= 1e-4

@@ -48,6 +48,20 @@ def test_bad_configs_are_refused():
         get_config("paper", classes=("Car", "Tram"))
     with pytest.raises(ValueError, match="unknown config keys"):
         Config.from_dict({"preset": "paper", "colour": "red"})
+    fast = get_config("fast").net_layers
+    for layers, match in [((("up", 64),) + fast, "needs an earlier 'pool'"),
+                          (fast + (("up", 64, 3),), "is not"), (fast + (("upsample", 64),), "is not"),
+                          (fast + (("conv", 3, 0),), "is not"), (fast + ((),), "is not")]:
+        with pytest.raises(ValueError, match=match):
+            get_config("fast", net_layers=layers)
+
+
+def test_up_layers_undo_pools_in_the_output_stride():
+    fast = get_config("fast")
+    assert fast.replace(net_layers=fast.net_layers + (("up", 64),)).output_grid == (100, 88)
+    two = fast.replace(net_layers=fast.net_layers + (("up", 64), ("conv", 3, 32), ("up", 16)))
+    assert two.output_stride == 2 and two.output_grid == (200, 176)
+    assert Config.from_dict(json.loads(json.dumps(two.to_dict()))) == two
 
 
 @pytest.mark.parametrize("field, value", [("epochs", 0), ("batch_size", 0), ("lr", 0.0),

@@ -6,7 +6,7 @@ import torch
 
 from yolo3d.model.config import get_config
 from yolo3d.model.model_info import layer_table
-from yolo3d.model.networks import FeatureLearningNetwork, ThreeDNet, Yolo3D, scatter_to_bev
+from yolo3d.model.networks import FeatureLearningNetwork, ThreeDNet, Up, Yolo3D, scatter_to_bev
 
 
 def _voxels(n=50, t=8, seed=0):
@@ -113,9 +113,13 @@ def test_shapes_of_every_stage(preset):
     assert torch.isfinite(head).all()
 
 
-@pytest.mark.parametrize("preset", ["paper", "fast"])
-def test_parameter_counts_match_model_info(preset):
+NECK = get_config("fast").net_layers + (("up", 64),)
+
+
+@pytest.mark.parametrize("preset,layers", [("paper", None), ("fast", None), ("fast", NECK)])
+def test_parameter_counts_match_model_info(preset, layers):
     cfg = get_config(preset)
+    cfg = cfg.replace(net_layers=layers) if layers else cfg
     with torch.device("meta"):
         model = Yolo3D(cfg)
     assert sum(p.numel() for p in model.parameters()) == sum(r.params for r in layer_table(cfg))
@@ -159,3 +163,28 @@ def test_mixed_precision_runs_3dnet_in_bfloat16_and_keeps_fln_and_head_in_float3
     # bfloat16 keeps about 3 significant digits: close to the float32 pass, not equal to it.
     assert not torch.equal(head, ref_head)
     torch.testing.assert_close(head, ref_head, atol=0.1, rtol=0.05)
+
+
+def test_an_up_layer_returns_to_the_finer_stride_and_meets_the_skip():
+    """('up', F) after the fast body: a stride-4 head whose input is the transposed conv's F
+    channels followed by the body's stride-4 map (the input of the pool the 'up' undoes)."""
+    neck = get_config("fast").replace(net_layers=NECK)
+    assert neck.output_stride == 4 and neck.output_grid == (100, 88)
+    torch.manual_seed(0)
+    net = ThreeDNet(neck).eval()
+    grid = torch.randn(1, neck.bev_channels, 64, 48)
+    seen = {}
+    modules = list(net.body)
+    up = modules.index(next(m for m in modules if isinstance(m, Up)))
+    last_pool = max(i for i, m in enumerate(modules) if isinstance(m, torch.nn.MaxPool2d))
+    net.body[up].register_forward_hook(lambda m, args, out: seen.update(args=args, out=out))
+    with torch.no_grad():
+        head = net(grid)
+        coarse, fine = net.body[:up](grid), net.body[:last_pool](grid)
+    assert head.shape == (1, neck.head_channels, 16, 12)
+    x, skip = seen["args"]
+    assert x.shape == (1, 128, 8, 6) and torch.equal(x, coarse)
+    assert skip.shape == (1, 64, 16, 12) and torch.equal(skip, fine)
+    out = seen["out"]
+    assert out.shape == (1, 128, 16, 12) and torch.equal(out[:, 64:], skip)
+    assert not torch.equal(out[:, :64], torch.zeros_like(out[:, :64]))

@@ -264,6 +264,17 @@ def test_two_data_sets_mixed_validated_on_both_and_fine_tuned(tiny_data, kitti_r
     assert torch.equal(norms[-1].running_var, [m for m in start.net.body
                                                if isinstance(m, torch.nn.BatchNorm2d)][-1].running_var)
     assert len(convs) == 13 and torch.equal(run.model.net.head.weight, start.net.head.weight)
+    # A neck on the same body keeps the body and starts its 'up' layer afresh; the head too
+    # where the neck gives it another width (32 + the skip's 64, not the body's 128).
+    for width, head_kept in ((64, True), (32, False)):
+        neck = cfg.replace(net_layers=cfg.net_layers + (("up", width),))
+        run = train_module._start(neck, RunOptions(data=tiny_data, out=tmp_path / f"n{width}",
+                                                   init=first / "last.pt", progress=False))
+        mine = run.model.state_dict()
+        assert all(torch.equal(mine[k], v) for k, v in init.items() if k.startswith("net.body."))
+        ups = [k for k in mine if k not in init]
+        assert ups and all(k.startswith("net.body.42.") for k in ups)
+        assert torch.equal(mine["net.head.bias"], init["net.head.bias"]) == head_kept
     with pytest.raises(ValueError, match="2 --mix values for 3 data roots"):
         train_module._start(cfg, RunOptions(data=[tiny_data] * 3, mix=[1, 1], out=tmp_path / "y",
                                             progress=False))
