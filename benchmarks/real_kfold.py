@@ -69,6 +69,12 @@ RECIPES["neck"] = {**RECIPES["mixed"],
                    "config": {**RECIPES["mixed"]["config"],
                               "net_layers": [*map(list, get_config("fast").net_layers),
                                              ["up", 64]]}}
+# The stride-4 head without its last two layers (a 1x1 and a 3x3 conv at stride 4: 0.72 of
+# its 3.66 GMACs past the sparse first conv), the head reading the 3x3 conv before them; every
+# weight kept has the start's values (--init).
+RECIPES["stride4_short"] = {**RECIPES["stride4"],
+                            "config": {**RECIPES["stride4"]["config"],
+                                       "net_layers": _finer(get_config("fast").net_layers)[:-2]}}
 # Hard negatives (issue 16 item 6), a branch off the height row (its 128 steps, not mixed's
 # 456, to be measured in one session): the 16 most confident empty predictors of each frame
 # count again, twice as much (lambda_hard 2 against lambda_noobj 0.5).

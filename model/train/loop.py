@@ -282,8 +282,8 @@ def _load_init(model: nn.Module, config: Config, path: Path, device: torch.devic
     """--init: the weights of another run's checkpoint (its optimiser, schedule and history
     stay behind). A checkpoint whose head lacks this run's direction bins gives every weight
     but those new channels, which start afresh; one whose 3DNet differs only in its pools and
-    'up' layers (an output stride of 8 into one of 4) gives every weight, renumbered, and the
-    'up' layers it lacks start afresh. Weights of another shape
+    'up' layers (an output stride of 8 into one of 4), or ends sooner, gives every weight of
+    the convolutions both have, renumbered, and the 'up' layers it lacks start afresh. Weights of another shape
     (another preset) are a ValueError that says so."""
     state = load_checkpoint(path, device)
     weights = dict(state["model"])
@@ -301,8 +301,11 @@ def _load_init(model: nn.Module, config: Config, path: Path, device: torch.devic
     if say:
         extra = f"; the head's {fresh} new channels per anchor start afresh" if fresh else ""
         if renumbered:
-            extra += (f"; its 3DNet had output stride {old.output_stride}, this one "
-                      f"{config.output_stride} (the same convolutions, other pools)")
+            n_old, n_new = (sum(1 for layer in c.net_layers if layer[0] == "conv")
+                            for c in (old, config))
+            extra += (f"; its 3DNet had output stride {old.output_stride} and {n_old} "
+                      f"convolutions, this one {config.output_stride} and {n_new} (its first "
+                      f"{n_new} carried over)")
         if new_ups:
             extra += f"; its {new_ups} 'up' layer(s) start afresh"
         print(f"yolo3d train: starting from the weights of {path} (epoch {state['epoch']})"
@@ -310,13 +313,15 @@ def _load_init(model: nn.Module, config: Config, path: Path, device: torch.devic
 
 
 def _renumber_body(weights: dict, old: Config, new: Config) -> bool:
-    """Where the two 3DNet bodies hold the same convolutions and differ only in their pools (a
-    finer or coarser head), rename the checkpoint's body weights to this body's module indices
-    (nn.Sequential numbers the pools too). -> whether anything was renamed."""
+    """Where this 3DNet body holds the checkpoint's convolutions, or the first of them, and
+    differs in its pools or 'up' layers (a finer or coarser head, a shorter tail), rename the
+    checkpoint's body weights to this body's module indices (nn.Sequential numbers the pools
+    too) and drop those of convolutions it lacks. -> whether anything was renamed."""
     def convs(layers: tuple) -> list:
         return [layer for layer in layers if layer[0] == "conv"]
 
-    if old.net_layers == new.net_layers or convs(old.net_layers) != convs(new.net_layers):
+    kept = convs(new.net_layers)
+    if old.net_layers == new.net_layers or convs(old.net_layers)[:len(kept)] != kept:
         return False
     # As networks.ThreeDNet builds its body: a conv layer is a (Conv2d, BatchNorm2d,
     # LeakyReLU) triple, a pool one module.
@@ -328,13 +333,16 @@ def _renumber_body(weights: dict, old: Config, new: Config) -> bool:
             index += 3 if layer[0] == "conv" else 1
         return out
 
-    moved = dict(zip(starts(old.net_layers), starts(new.net_layers)))
+    old_starts = starts(old.net_layers)
+    moved = dict(zip(old_starts, starts(new.net_layers)))  # the convolutions both have
     renamed = {}
     for name, value in weights.items():
         parts = name.split(".")
         if name.startswith("net.body.") and len(parts) > 3:
             first = int(parts[2])
-            base = max(s for s in moved if s <= first)
+            base = max(s for s in old_starts if s <= first)
+            if base not in moved:  # a convolution past the end of this shorter body
+                continue
             parts[2] = str(moved[base] + first - base)
         renamed[".".join(parts)] = value
     weights.clear()

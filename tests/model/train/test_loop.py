@@ -264,6 +264,13 @@ def test_two_data_sets_mixed_validated_on_both_and_fine_tuned(tiny_data, kitti_r
     assert torch.equal(norms[-1].running_var, [m for m in start.net.body
                                                if isinstance(m, torch.nn.BatchNorm2d)][-1].running_var)
     assert len(convs) == 13 and torch.equal(run.model.net.head.weight, start.net.head.weight)
+    # A body that ends two layers sooner keeps the weights of the convolutions it has.
+    short = finer.replace(net_layers=finer.net_layers[:-2])
+    run = train_module._start(short, RunOptions(data=tiny_data, out=tmp_path / "short",
+                                                init=first / "last.pt", progress=False))
+    kept = [m for m in run.model.net.body if isinstance(m, torch.nn.Conv2d)]
+    assert len(kept) == 11 and all(torch.equal(a.weight, b.weight) for a, b in zip(kept, convs))
+    assert torch.equal(run.model.net.head.weight, start.net.head.weight)
     # A neck on the same body keeps the body and starts its 'up' layer afresh; the head too
     # where the neck gives it another width (32 + the skip's 64, not the body's 128).
     for width, head_kept in ((64, True), (32, False)):
