@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+# How each layer kind moves the output stride, as a power of two.
+STRIDE_STEP = {"conv": 0, "pool": 1, "up": -1}
 # The 3DNet layers of thesis Table 4.1: ("conv", kernel, filters) or ("pool",); and ("up", filters),
 # not the thesis': a 2x2 stride-2 transposed conv back to the stride before the last unmatched
 # pool, its output concatenated with the body's map there (a skip, as YOLOv3's route, SECOND's and
@@ -197,7 +199,7 @@ class Config:
                     isinstance(v, int) and v > 0 for v in layer[1:]):
                 raise ValueError(f"net_layers: {list(layer)} is not ['conv', kernel, filters], "
                                  "['pool'] or ['up', filters]")
-            depth += {"conv": 0, "pool": 1, "up": -1}[kind]
+            depth += STRIDE_STEP[kind]
             if depth < 0:
                 raise ValueError("net_layers: an 'up' layer needs an earlier 'pool' to undo")
         if self.train.precision not in TRAIN_PRECISIONS:
@@ -221,7 +223,24 @@ class Config:
     @property
     def output_stride(self) -> int:
         """Grid cells per head cell along x and y: 2 ** (pools - ups)."""
-        return 2 ** sum({"pool": 1, "up": -1}.get(layer[0], 0) for layer in self.net_layers)
+        return 2 ** sum(STRIDE_STEP[layer[0]] for layer in self.net_layers)
+
+    def net_channels(self) -> list[tuple[tuple, int, int]]:
+        """(layer, channels in, channels out) of every 3DNet layer in order: a pool keeps its
+        input's width; an 'up' gives its filters plus those of the map it returns to (the
+        input of the last pool not yet undone). The head reads the last layer's output."""
+        rows, cin, skips = [], self.bev_channels, []
+        for layer in self.net_layers:
+            if layer[0] == "pool":
+                skips.append(cin)
+                cout = cin
+            elif layer[0] == "up":
+                cout = layer[1] + skips.pop()
+            else:
+                cout = layer[2]
+            rows.append((layer, cin, cout))
+            cin = cout
+        return rows
 
     @property
     def output_grid(self) -> tuple[int, int]:

@@ -36,25 +36,21 @@ def layer_table(config: Config) -> list[Layer]:
     cin = config.bev_channels
     rows.append(Layer("scatter", "scatter to BEV", (cin, h, w), 0, 0))
     conv = pool = up = 0
-    skips = []
-    for spec in config.net_layers:
+    for spec, cin, cout in config.net_channels():
         if spec[0] == "pool":
             pool += 1
-            skips.append(cin)
             h, w = h // 2, w // 2
-            rows.append(Layer(f"maxpool{pool}", "maxpool 2x2/2", (cin, h, w), 0, 0))
-            continue
-        if spec[0] == "up":
-            up, cout = up + 1, spec[1]
+            rows.append(Layer(f"maxpool{pool}", "maxpool 2x2/2", (cout, h, w), 0, 0))
+        elif spec[0] == "up":
+            up, f = up + 1, spec[1]
             h, w = h * 2, w * 2
-            rows.append(Layer(f"up{up}", "deconv 2x2/2 + skip", (cout + skips[-1], h, w),
-                              cin * cout * 4 + 2 * cout, h * w * cin * cout))
-            cin = cout + skips.pop()
-            continue
-        _, k, cout = spec
-        conv += 1
-        rows.append(Layer(f"conv{conv}", f"conv {k}x{k}", (cout, h, w), cin * cout * k * k + 2 * cout,
-                          h * w * cin * cout * k * k))
+            rows.append(Layer(f"up{up}", "deconv 2x2/2 + skip", (cout, h, w),
+                              cin * f * 4 + 2 * f, h * w * cin * f))
+        else:
+            k = spec[1]
+            conv += 1
+            rows.append(Layer(f"conv{conv}", f"conv {k}x{k}", (cout, h, w),
+                              cin * cout * k * k + 2 * cout, h * w * cin * cout * k * k))
         cin = cout
     conv += 1
     cout = config.head_channels

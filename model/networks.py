@@ -156,20 +156,17 @@ class ThreeDNet(nn.Module):
     def __init__(self, config: Config):
         super().__init__()
         layers: list[nn.Module] = []
-        cin, skips = config.bev_channels, []
-        for spec in config.net_layers:
+        cin = config.bev_channels  # the head's input where there are no layers at all
+        for spec, cin, cout in config.net_channels():
             if spec[0] == "pool":
                 layers.append(nn.MaxPool2d(2, 2))
-                skips.append(cin)
-                continue
-            if spec[0] == "up":
+            elif spec[0] == "up":
                 layers.append(Up(cin, spec[1]))
-                cin = spec[1] + skips.pop()
-                continue
-            _, k, cout = spec
-            layers += [nn.Conv2d(cin, cout, k, padding=k // 2, bias=False),
-                       nn.BatchNorm2d(cout, eps=1e-3, momentum=0.1),
-                       nn.LeakyReLU(0.1, inplace=True)]
+            else:
+                k = spec[1]
+                layers += [nn.Conv2d(cin, cout, k, padding=k // 2, bias=False),
+                           nn.BatchNorm2d(cout, eps=1e-3, momentum=0.1),
+                           nn.LeakyReLU(0.1, inplace=True)]
             cin = cout
         # A Sequential, so checkpoints name the layers body.<index> whatever the kinds.
         self.body = nn.Sequential(*layers)

@@ -30,7 +30,7 @@ from yolo3d.model.checkpoint import load_checkpoint, save_checkpoint
 from yolo3d.model.coding import decode_head, make_anchors
 from yolo3d.model.config import Config
 from yolo3d.model.eval.evaluation import evaluate_labels
-from yolo3d.model.networks import Yolo3D
+from yolo3d.model.networks import Up, Yolo3D
 from yolo3d.model.predict import predict_frames, resolve_device
 from yolo3d.model.results import split_frame_ids
 from yolo3d.model.train.dataset import KittiDataset, collate
@@ -354,8 +354,6 @@ def _fresh_ups(weights: dict, model: nn.Module) -> int:
     """Give `weights` this model's own initial weights for every 'up' layer the checkpoint
     lacks (a neck added to a body that had none), and for the head too where the neck changed
     its width. -> how many layers were added."""
-    from yolo3d.model.networks import Up
-
     own, added = model.state_dict(), 0
     for name, module in model.named_modules():
         if isinstance(module, Up) and not any(k.startswith(name + ".") for k in weights):
