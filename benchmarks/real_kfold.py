@@ -81,6 +81,10 @@ RECIPES["stride4_short"] = {**RECIPES["stride4"],
 RECIPES["negatives"] = {**RECIPES["height"],
                         "config": {**RECIPES["height"]["config"], "hard_negatives": 16,
                                    "lambda_hard": 2.0}}
+# Synthetic clutter closer to the real one (issue 16 item 6), on the stride-4 row: the same 300
+# streets (seed 100) with unlabelled street furniture, `yolo3d synth --out
+# runs/synth300_furniture --frames 300 --seed 100 --val-fraction 0.1 --furniture`.
+RECIPES["furniture"] = {**RECIPES["stride4"], "synthetic": "runs/synth300_furniture"}
 SHOWN = [("Car", "bbox"), ("Car", "bev"), ("Car", "3d"), ("Car", "aos"),
          ("Pedestrian", "bev"), ("Pedestrian", "3d"), ("Cyclist", "bev"), ("Cyclist", "3d")]
 
@@ -102,7 +106,8 @@ def fold_model(recipe: dict, fold: Path, out: Path, opts) -> Path:
             "--epochs", recipe.get("epochs", opts.epochs), "--val-every", 1000,
             "--seed", opts.seed, "--out", out, "--quiet"]
     if recipe.get("synthetic"):  # a second source, its own train split, weighted by --mix
-        args += ["--data", opts.synthetic, "--train-split", "train",
+        synthetic = recipe["synthetic"] if isinstance(recipe["synthetic"], str) else opts.synthetic
+        args += ["--data", synthetic, "--train-split", "train",
                  "--mix", *recipe["mix"], "--steps-per-epoch", recipe["steps_per_epoch"]]
     if recipe.get("init", True):
         args += ["--init", START]

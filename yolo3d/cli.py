@@ -13,7 +13,8 @@ def _synth(args: argparse.Namespace) -> int:
     from yolo3d.model.synth.dataset import generate_dataset
 
     summary = generate_dataset(Path(args.out), frames=args.frames, seed=args.seed,
-                               workers=args.workers, val_fraction=args.val_fraction)
+                               workers=args.workers, val_fraction=args.val_fraction,
+                               furniture=args.furniture)
     print(summary.describe())
     return 0
 
@@ -220,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="worker processes (default: the number of CPU cores)")
     p.add_argument("--val-fraction", type=float, default=0.5,
                    help="share of frames listed in ImageSets/val.txt (default 0.5, as KITTI's split)")
+    p.add_argument("--furniture", action="store_true",
+                   help="add unlabelled street furniture (bicycle racks with riderless bicycles, bins, "
+                        "bollards, cabinets, low walls, skips, advertising columns): negatives")
     p.set_defaults(func=_synth)
 
     p = sub.add_parser("gt-database", help="collect the labelled objects of a split, with their "

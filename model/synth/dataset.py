@@ -49,10 +49,10 @@ class SynthSummary:
                 f"{self.frames_per_second:.2f} frames/s")
 
 
-def _write_one(job: tuple[Path, int, int]) -> tuple[int, dict[str, int]]:
+def _write_one(job: tuple[Path, int, int, bool]) -> tuple[int, dict[str, int]]:
     """Generate and write one frame -> (points, label lines per class). Runs in a worker."""
-    out, seed, index = job
-    fr = generate_frame(seed, index)
+    out, seed, index, furniture = job
+    fr = generate_frame(seed, index, furniture=furniture)
     paths = kitti.FramePaths(out, f"{index:06d}")
     kitti.write_velodyne(paths.velodyne, fr.points)
     kitti.write_labels(paths.label, fr.labels)
@@ -94,9 +94,11 @@ def _prepare(out: Path) -> None:
 
 
 def generate_dataset(out: Path, frames: int, seed: int, workers: int | None = None,
-                     val_fraction: float = 0.5, progress: bool = True) -> SynthSummary:
+                     val_fraction: float = 0.5, progress: bool = True,
+                     furniture: bool = False) -> SynthSummary:
     """Write `frames` synthetic frames in the KITTI layout under `out`:
     training/{velodyne,label_2,calib}/NNNNNN.{bin,txt,txt}, ImageSets/{train,val,trainval}.txt.
+    furniture: streets with unlabelled street furniture too (`generate_frame`).
 
     workers: processes (default os.cpu_count()); frame i is identical for any worker count."""
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
@@ -109,9 +111,10 @@ def generate_dataset(out: Path, frames: int, seed: int, workers: int | None = No
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     out = Path(out)
     _prepare(out)
-    (out / MARKER).write_text(f"yolo3d synth seed={seed} frames={frames}\n")
+    (out / MARKER).write_text(f"yolo3d synth seed={seed} frames={frames}"
+                              f"{' furniture' if furniture else ''}\n")
     workers = int(min(workers, frames))
-    jobs = [(out, int(seed), i) for i in range(int(frames))]
+    jobs = [(out, int(seed), i, bool(furniture)) for i in range(int(frames))]
     from tqdm import tqdm
 
     t0 = time.perf_counter()

@@ -100,6 +100,11 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0, int(index))))
 
 
+def furniture_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator of frame `index`'s street furniture: independent of `frame_rng`'s stream."""
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1, int(index))))
+
+
 def occlusion_level(visible_share: np.ndarray) -> np.ndarray:
     """visible_share (K,) in [0, 1] or NaN -> KITTI occluded (K,): 0 / 1 / 2, 3 when unknown."""
     v = np.asarray(visible_share, dtype=np.float64)
@@ -149,11 +154,13 @@ def make_labels(boxes: np.ndarray, classes: np.ndarray, object_points: np.ndarra
     return labels, np.r_[lab, dc].astype(np.int64)
 
 
-def generate_frame(seed: int, index: int, sensor: Sensor = SENSOR) -> SynthFrame:
-    """Frame `index` of the data set of `seed`: a sampled street, its scan, calib and labels."""
+def generate_frame(seed: int, index: int, sensor: Sensor = SENSOR, furniture: bool = False) -> SynthFrame:
+    """Frame `index` of the data set of `seed`: a sampled street, its scan, calib and labels;
+    furniture: street furniture as well (bicycle racks, bins, walls...: unlabelled clutter)."""
     rng = frame_rng(seed, index)
     # One generator, drawn from in this order (street, calib, scan): a frame's bytes depend on it.
-    scene, boxes, classes, kind = build_scene(rng)
+    # The furniture has its own, so with it the frame is the same street, calib and traffic.
+    scene, boxes, classes, kind = build_scene(rng, furniture=furniture_rng(seed, index) if furniture else None)
     calib = make_calib(rng)
     scan = cast(scene, sensor, rng)
     k = len(boxes)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from yolo3d.model import geometry
-from yolo3d.model.synth.scene import Ground, SceneBuilder
+from yolo3d.model.synth.scene import BACKGROUND, Ground, SceneBuilder
 
 # Object sizes (l, w, h) mean and spread, close to KITTI's label statistics.
 SIZES: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -53,6 +53,21 @@ class Placer:
         radius, albedo) / ("ell", centre, semi, albedo, pitch), all in the object frame;
         lwh: the label box's (l, w, h) -> the object's id."""
         obj = self.sb.new_object()
+        zg = self._put(x, y, yaw, parts, obj)
+        l, w, h = lwh
+        self.boxes.append((x, y, zg + h / 2, l, w, h, float(geometry.wrap_angle(yaw))))
+        self.classes.append(cls)
+        self.occupied.append((x, y, 0.5 * np.hypot(l, w)))
+        return obj
+
+    def clutter(self, x: float, y: float, yaw: float, parts, radius: float) -> None:
+        """The same parts as `object`, but background: no label, no object id; its footprint
+        (a disc of `radius` m) is taken."""
+        self._put(x, y, yaw, parts, BACKGROUND)
+        self.occupied.append((x, y, radius))
+
+    def _put(self, x: float, y: float, yaw: float, parts, obj: int) -> float:
+        """Parts into the scene at (x, y, yaw), standing on the ground -> the ground's height."""
         zg = float(self.ground.height(np.float64(x), np.float64(y)))
         c, s = np.cos(yaw), np.sin(yaw)
 
@@ -71,11 +86,7 @@ class Placer:
             else:
                 _, ctr, semi, alb, pitch = p
                 self.sb.ellipsoid(world(*ctr), semi, yaw=yaw, pitch=pitch, albedo=alb, obj=obj)
-        l, w, h = lwh
-        self.boxes.append((x, y, zg + h / 2, l, w, h, float(geometry.wrap_angle(yaw))))
-        self.classes.append(cls)
-        self.occupied.append((x, y, 0.5 * np.hypot(l, w)))
-        return obj
+        return zg
 
 
 def _paint(rng: np.random.Generator) -> float:
@@ -168,16 +179,23 @@ def pedestrian_parts(l, w, h, rng) -> list:
     ]
 
 
-def cyclist_parts(l, w, h, rng) -> list:
-    """A bicycle (two wheels, frame, handlebar) and a rider leaning forward."""
-    cloth = float(rng.uniform(0.08, 0.5))
+def bicycle_parts(l, w) -> list:
+    """A bicycle alone, `l` m long, handlebar at most `w` wide: two porous wheels, the frame and
+    the handlebar (a Cyclist's without its rider; parked, it is clutter)."""
     wr = 0.33
-    bar_x = l / 2 - 0.42
     return [
         ("box", (l / 2 - wr, 0, wr), (2 * wr, 0.04, 2 * wr), 0.06, 0.5, 0.0),
         ("box", (-l / 2 + wr, 0, wr), (2 * wr, 0.04, 2 * wr), 0.06, 0.5, 0.0),
         ("box", (0, 0, 0.55), (l - 2 * wr, 0.05, 0.1), 0.3, 0.0, 0.0),
-        ("box", (bar_x, 0, 0.98), (0.05, min(0.5, w - 0.04), 0.04), 0.3, 0.0, 0.0),
+        ("box", (l / 2 - 0.42, 0, 0.98), (0.05, min(0.5, w - 0.04), 0.04), 0.3, 0.0, 0.0),
+    ]
+
+
+def cyclist_parts(l, w, h, rng) -> list:
+    """A bicycle (two wheels, frame, handlebar) and a rider leaning forward."""
+    cloth = float(rng.uniform(0.08, 0.5))
+    bar_x = l / 2 - 0.42
+    return bicycle_parts(l, w) + [
         ("cyl", -0.05, 0.12, 0.3, 0.88, 0.07, cloth),
         ("cyl", 0.05, -0.12, 0.3, 0.88, 0.07, cloth),
         ("ell", (-0.12, 0, 1.18), (0.14, 0.18, 0.3), cloth, np.radians(25)),

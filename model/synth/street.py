@@ -1,7 +1,10 @@
 """The street a frame is set in (NumPy only): a straight road with lanes, parking strips and
 perhaps a cross street; the ground under it; kerbs, sidewalks, buildings, fences and hedges,
 poles, trees and bushes; parked rows, traffic, pedestrians and cyclists. `build_scene` samples
-all of it for one frame, in a fixed order of draws.
+all of it for one frame, in a fixed order of draws. Optionally street furniture too (bicycle
+racks with riderless bicycles, bins, bollards, cabinets, low walls, skips, advertising columns):
+unlabelled clutter of the sizes of the labelled classes, drawn from a generator of its own so
+the street and its objects are those of the frame without it.
 """
 from __future__ import annotations
 
@@ -9,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from yolo3d.model.synth.parts import SIZES, Placer, place
+from yolo3d.model import iou
+from yolo3d.model.synth.parts import SIZES, Placer, bicycle_parts, place
 from yolo3d.model.synth.scene import Ground, SceneBuilder
 from yolo3d.model.synth.sensor import SENSOR
 
@@ -249,6 +253,108 @@ def _tree(sb: SceneBuilder, ground: Ground, x: float, y: float, rng: np.random.G
                  yaw=rng.uniform(0, np.pi), albedo=float(rng.uniform(0.35, 0.55)), porosity=0.35)
 
 
+# ---- street furniture: clutter the size of the labelled classes, never labelled ------------
+
+def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.random.Generator):
+    """Street furniture on both sidewalks (and skips in the parking strips). Each piece's
+    footprint, 0.3 m wider all round, keeps clear of every labelled object's box and of the
+    furniture before it; not of buildings and trees (primitives may touch: the nearest hit
+    wins). Real false positives sit on exactly such things: bicycle racks and bins read as
+    cyclists and pedestrians, skips and low walls as cars."""
+    ground = sb.ground
+    taken = [iou.lidar_to_bev(np.array(pl.boxes, dtype=np.float64).reshape(-1, 7))]
+
+    def fits(s: float, u: float, along: float, across: float) -> bool:
+        """Whether a footprint centred at road (s, u), `along` x `across` m, is free; if so,
+        it is taken."""
+        x, y = road.to_xy(s, u)
+        rect = np.array([[float(x), float(y), along + 0.6, across + 0.6, road.psi]])
+        if (iou.rect_intersection_area(rect, np.concatenate(taken)) > 0).any():
+            return False
+        taken.append(rect)
+        return True
+
+    def zg(x, y) -> float:
+        return float(ground.height(np.float64(x), np.float64(y)))
+
+    s_lo, s_hi = -40.0, 80.0
+    tries = {"city": (12, 28), "residential": (6, 16), "road": (1, 5)}[kind]
+    for side in (-1, 1):
+        for _ in range(int(rng.integers(*tries))):
+            s = float(rng.uniform(s_lo, s_hi))
+            what = str(rng.choice(["rack", "bin", "bollards", "cabinet", "wall", "column"],
+                                  p=[0.25, 0.25, 0.15, 0.15, 0.12, 0.08]))
+            # Across the sidewalk: a share of its width from the kerb.
+            u = side * (road.half + road.sidewalk * float(rng.uniform(0.2, 0.85)))
+            if road.in_cross(s, 3.0):
+                continue
+            x, y = road.to_xy(s, u)
+            if what == "rack":  # inverted U hoops across the road, most with a bicycle
+                hoops, pitch = int(rng.integers(3, 9)), float(rng.uniform(0.7, 1.0))
+                if not fits(s + hoops * pitch / 2, u, hoops * pitch, 1.8):
+                    continue
+                for k in range(hoops):
+                    hs = s + (k + 0.5) * pitch
+                    for du in (-0.3, 0.3):
+                        hx, hy = road.to_xy(hs, u + du)
+                        sb.cylinder(hx, hy, zg(hx, hy) - 0.05, zg(hx, hy) + 0.8, 0.025, albedo=0.5)
+                    hx, hy = road.to_xy(hs, u)
+                    sb.box((hx, hy, zg(hx, hy) + 0.8), (0.05, 0.65, 0.05), yaw=road.psi, albedo=0.5)
+                    if rng.random() < 0.6:
+                        # Parked without a rider, which KITTI does not label a Cyclist.
+                        bx, by = road.to_xy(hs + 0.15, u + float(rng.normal(0, 0.1)))
+                        yaw = road.psi + np.pi / 2 + float(rng.normal(0, 0.1)) + np.pi * float(rng.random() < 0.5)
+                        pl.clutter(float(bx), float(by), yaw, bicycle_parts(float(rng.uniform(1.6, 1.8)), 0.6), 0.0)
+            elif what == "bollards":  # a row at the kerb
+                count, gap = int(rng.integers(3, 10)), float(rng.uniform(1.2, 2.5))
+                u = side * (road.half + 0.3)
+                if not fits(s + (count - 1) * gap / 2, u, (count - 1) * gap + 0.2, 0.2):
+                    continue
+                r, top = float(rng.uniform(0.05, 0.1)), float(rng.uniform(0.8, 1.1))
+                alb = float(rng.uniform(0.3, 0.8))
+                for k in range(count):
+                    bx, by = road.to_xy(s + k * gap, u)
+                    sb.cylinder(bx, by, zg(bx, by) - 0.05, zg(bx, by) + top, r, albedo=alb)
+            elif what == "bin":
+                r = float(rng.uniform(0.22, 0.35))
+                if not fits(s, u, 2 * r, 2 * r):
+                    continue
+                sb.cylinder(x, y, zg(x, y) - 0.05, zg(x, y) + float(rng.uniform(0.8, 1.15)), r,
+                            albedo=float(rng.uniform(0.1, 0.5)))
+            elif what == "cabinet":  # a utility cabinet, a pedestrian's height
+                l, w, h = float(rng.uniform(0.5, 1.3)), float(rng.uniform(0.3, 0.6)), float(rng.uniform(1.0, 1.7))
+                if not fits(s, u, l, w):
+                    continue
+                sb.box((x, y, zg(x, y) + h / 2 - 0.05), (l, w, h + 0.1), yaw=road.psi,
+                       albedo=float(rng.uniform(0.2, 0.6)))
+            elif what == "wall":  # a low wall or a wall's end, along or across the sidewalk's back
+                length, hgt, thick = float(rng.uniform(1.5, 6.0)), float(rng.uniform(0.5, 1.4)), float(rng.uniform(0.2, 0.45))
+                across = bool(rng.random() < 0.5)
+                u = side * (road.half + road.sidewalk + (length / 2 if across else thick))
+                dims = (thick, length) if across else (length, thick)
+                if not fits(s, u, *dims):
+                    continue
+                x, y = road.to_xy(s, u)
+                sb.box((x, y, zg(x, y) + hgt / 2 - 0.1), (*dims, hgt + 0.2), yaw=road.psi,
+                       albedo=float(rng.uniform(0.25, 0.55)))
+            else:  # an advertising column: a pedestrian's height, twice its girth
+                r = float(rng.uniform(0.45, 0.7))
+                if not fits(s, u, 2 * r, 2 * r):
+                    continue
+                sb.cylinder(x, y, zg(x, y) - 0.05, zg(x, y) + float(rng.uniform(2.4, 3.0)), r,
+                            albedo=float(rng.uniform(0.3, 0.7)))
+    # Skips and containers in the parking strips: a car's footprint without a car's shape.
+    for u in road.parking:
+        for _ in range(int(rng.integers(0, 3))):
+            s = float(rng.uniform(s_lo, s_hi))
+            l, w, h = float(rng.uniform(2.5, 4.5)), float(rng.uniform(1.5, 2.1)), float(rng.uniform(0.9, 1.6))
+            if road.in_cross(s, 3 + l / 2) or not fits(s, u, l, w):
+                continue
+            x, y = road.to_xy(s, u)
+            sb.box((x, y, zg(x, y) + h / 2 - 0.05), (l, w, h + 0.1), yaw=road.psi,
+                   albedo=float(rng.uniform(0.1, 0.5)))
+
+
 # ---- traffic ---------------------------------------------------------------------------------
 
 def _vehicle_class(rng: np.random.Generator, parked: bool) -> str:
@@ -328,9 +434,12 @@ def _traffic(pl: Placer, road: _Road, kind: str, rng: np.random.Generator) -> No
 
 # ---- one street ------------------------------------------------------------------------------
 
-def build_scene(rng: np.random.Generator, kind: str | None = None):
+def build_scene(rng: np.random.Generator, kind: str | None = None,
+                furniture: np.random.Generator | None = None):
     """Sample a street -> (scene.Scene, boxes (K, 7) LiDAR x, y, z, l, w, h, yaw of every object,
-    classes (K,) str, kind); kind None draws one of SCENE_TYPES by SCENE_WEIGHTS."""
+    classes (K,) str, kind); kind None draws one of SCENE_TYPES by SCENE_WEIGHTS. furniture: a
+    generator of its own for street furniture, or None for none; rng's draws are the same either
+    way, so a street with furniture is the same street with more clutter."""
     if kind is None:
         kind = str(rng.choice(SCENE_TYPES, p=SCENE_WEIGHTS))
     road = _sample_road(kind, rng)
@@ -338,5 +447,7 @@ def build_scene(rng: np.random.Generator, kind: str | None = None):
     pl = Placer(sb, sb.ground)
     _traffic(pl, road, kind, rng)  # first, so streetside clutter keeps clear of the vehicles
     _street(sb, pl, road, kind, rng)
+    if furniture is not None:
+        _furniture(sb, pl, road, kind, furniture)
     boxes = np.array(pl.boxes, dtype=np.float64).reshape(-1, 7)
     return sb.build(), boxes, np.array(pl.classes, dtype=object), kind

@@ -69,3 +69,17 @@ def test_cli_synth(tmp_path, capsys):
     assert "frames/s" in capsys.readouterr().out
     assert kitti.frame_ids(tmp_path / "d") == ["000000"]
     assert cli.main(["synth", "--out", str(tmp_path / "d"), "--frames", "0"]) == 2
+
+
+def test_dataset_with_street_furniture(tmp_path):
+    """`yolo3d synth --furniture` writes generate_frame(seed, i, furniture=True), says so in its
+    marker, and keeps every labelled object of the plain data set."""
+    rc = cli.main(["synth", "--out", str(tmp_path / "f"), "--frames", "2", "--seed", str(SEED),
+                   "--workers", "1", "--furniture"])
+    assert rc == 0
+    root = tmp_path / "f"
+    assert "furniture" in (root / MARKER).read_text()
+    fr = generate_frame(SEED, 1, furniture=True)
+    assert np.array_equal(kitti.read_velodyne(kitti.FramePaths(root, "000001").velodyne), fr.points)
+    plain = generate_frame(SEED, 1)
+    assert np.array_equal(fr.boxes, plain.boxes) and not np.array_equal(fr.points, plain.points)
