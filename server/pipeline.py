@@ -19,6 +19,7 @@ import json
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
@@ -40,6 +41,9 @@ Precision = Literal["auto", "fp32", "fp16", "bf16", "int8"]
 PROVIDERS: tuple[str, ...] = get_args(Provider)
 PRECISIONS: tuple[str, ...] = get_args(Precision)
 STAGES = ("voxelize", "vfe", "3dnet", "decode_nms")
+# The VFE graph runs as one onnxruntime run per part of the voxels, side by side; a part smaller
+# than this costs more in its thread hop (~0.1 ms) than it saves (a KITTI frame: 6k-15k voxels).
+VFE_MIN_VOXELS_PER_PART = 2048
 log = logging.getLogger("yolo3d.pipeline")
 _ORT_NAME = {"cuda": "CUDAExecutionProvider", "openvino": "OpenVINOExecutionProvider",
              "cpu": "CPUExecutionProvider"}
@@ -126,10 +130,42 @@ def resolve_runtime(provider: str, precision: str, bundle: Bundle,
     return runtime_candidates(provider, precision, bundle, available)[0]
 
 
+def _cores() -> int:
+    """The CPUs this process may run on (a container's cpuset, not the host's count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def vfe_inputs(vox: Voxels) -> dict[str, np.ndarray]:
     """The VFE graph's inputs, as the voxelizer hands them over: points (P, 7) float32,
     voxel_of (P,) int64, num_points (V,) int32."""
     return {"points": vox.points, "voxel_of": vox.voxel_of, "num_points": vox.num_points}
+
+
+def vfe_parts(num_points: np.ndarray, parts: int,
+              min_voxels: int = VFE_MIN_VOXELS_PER_PART) -> np.ndarray:
+    """num_points (V,) -> voxel bounds (k + 1,) int64, 0 = b_0 < ... < b_k = V: k <= parts
+    contiguous runs of voxels holding about equal numbers of points, none of fewer than
+    min_voxels voxels (k = 1, the whole, for a small cloud or parts = 1)."""
+    v = len(num_points)
+    k = max(1, min(int(parts), v // max(int(min_voxels), 1)))
+    if k == 1:
+        return np.array([0, v], dtype=np.int64)
+    ends = np.cumsum(num_points, dtype=np.int64)
+    # The first voxel whose points reach each k-th of the total starts the next part; the
+    # clip keeps every part at least min_voxels long on a skewed cloud.
+    cuts = np.searchsorted(ends, ends[-1] * np.arange(1, k) / k, side="right")
+    lo = min_voxels * np.arange(1, k)
+    cuts = np.clip(cuts, lo, v - min_voxels * np.arange(k - 1, 0, -1))
+    return np.concatenate([[0], cuts, [v]]).astype(np.int64)
+
+
+def vfe_part_inputs(vox: Voxels, a: int, b: int) -> dict[str, np.ndarray]:
+    """The VFE graph's inputs for voxels a..b-1 alone (their points are one run of rows, since
+    voxel_of is non-decreasing), renumbered from 0."""
+    p0 = int(np.searchsorted(vox.voxel_of, a))
+    p1 = int(np.searchsorted(vox.voxel_of, b))
+    return {"points": vox.points[p0:p1], "voxel_of": vox.voxel_of[p0:p1] - a,
+            "num_points": vox.num_points[a:b]}
 
 
 def graph_session(path, graph: str, provider: str = "cpu", precision: str = "fp32",
@@ -205,6 +241,11 @@ class Pipeline:
         net = graph_session(files["3dnet"], "3dnet", provider, precision, threads)
         self.provider, self.precision, self.graph_files = provider, precision, files
         self._vfe, self._net = vfe, net
+        # On the CPU the VFE's runs are single-threaded (graph_session), so the cores it would
+        # leave idle each take a part of the voxels instead (_features); a GPU runs it whole.
+        self.vfe_parts = 1 if provider == "cuda" else max(1, threads or _cores())
+        self._vfe_pool = (ThreadPoolExecutor(self.vfe_parts - 1, thread_name_prefix="yolo3d-vfe")
+                          if self.vfe_parts > 1 else None)
 
     def _check_metadata(self) -> None:
         """The config inside each graph must be the manifest's: a graph from another export
@@ -319,8 +360,20 @@ class Pipeline:
                               labels)
 
     def _features(self, vox: Voxels) -> np.ndarray:
-        """vfe.onnx: the voxels' points (P, 7) -> voxel features (V, C)."""
-        return self._vfe.run(None, vfe_inputs(vox))[0]
+        """vfe.onnx: the voxels' points (P, 7) -> voxel features (V, C).
+
+        With several cores, the voxels are cut into `vfe_parts` runs (vfe_parts) and the graph
+        runs once per part, side by side (onnxruntime lets go of the GIL while it runs). A
+        voxel's features depend on its own points alone and each row's arithmetic does not
+        depend on the batch, so the result is bit for bit that of one run (tests), and each run
+        keeps the one thread that the graph's ScatterND 'max' needs (graph_session)."""
+        bounds = vfe_parts(vox.num_points, self.vfe_parts)
+        if len(bounds) == 2:
+            return self._vfe.run(None, vfe_inputs(vox))[0]
+        rest = [self._vfe_pool.submit(self._vfe.run, None, vfe_part_inputs(vox, a, b))
+                for a, b in zip(bounds[1:-1], bounds[2:])]
+        first = self._vfe.run(None, vfe_part_inputs(vox, 0, int(bounds[1])))[0]
+        return np.concatenate([first, *(f.result()[0] for f in rest)])
 
     def _head(self, vox: Voxels, features: np.ndarray) -> np.ndarray:
         """3dnet.onnx: voxel features (V, C) + coords (V, 3) -> head (1, A*(8+K+D), H', W')."""

@@ -9,7 +9,8 @@ from yolo3d.cli import main
 from yolo3d.model import kitti
 from yolo3d.model.results import detections_to_labels
 from yolo3d.server.bundle import load_bundle
-from yolo3d.server.pipeline import Pipeline, RuntimeUnavailable, resolve_runtime, runtime_candidates
+from yolo3d.server.pipeline import (Pipeline, RuntimeUnavailable, resolve_runtime, runtime_candidates,
+                                    vfe_parts)
 
 CPU, OV, CUDA = "CPUExecutionProvider", "OpenVINOExecutionProvider", "CUDAExecutionProvider"
 
@@ -85,6 +86,42 @@ def test_the_vfe_runs_on_one_thread_whatever_was_asked(cloud):
         again = two.detect(cloud).detections
         np.testing.assert_array_equal(again.boxes, first.boxes)
         np.testing.assert_array_equal(again.scores, first.scores)
+
+
+def test_vfe_parts_are_contiguous_runs_of_about_equal_points():
+    rng = np.random.default_rng(0)
+    even = rng.integers(1, 17, 15_000)
+    skewed = np.r_[np.full(3_000, 16), np.ones(12_000, dtype=np.int64)]  # the dense voxels first
+    for num in (even, skewed):
+        for parts in (1, 2, 3, 4, 8):
+            b = vfe_parts(num, parts, min_voxels=2048)
+            k = len(b) - 1
+            assert k == min(parts, len(num) // 2048)
+            assert b[0] == 0 and b[-1] == len(num)
+            if k > 1:
+                assert np.diff(b).min() >= 2048  # never a sliver of a part
+            if num is even:  # each part within one voxel's points of an equal share
+                ends = np.r_[0, np.cumsum(num)][b]
+                assert np.abs(np.diff(ends) - num.sum() / k).max() <= 16
+    # The skewed cloud's equal cut would leave its first part under the minimum: it is moved.
+    assert list(vfe_parts(skewed, 2, min_voxels=2048)) == [0, 2048, 15_000]
+    assert list(vfe_parts(np.ones(3_000, dtype=np.int64), 2, min_voxels=2048)) == [0, 3_000]
+    assert list(vfe_parts(even, 1)) == [0, 15_000]
+
+
+def test_the_vfe_in_parts_gives_the_bits_of_one_run(kitti_root):
+    # Each voxel's features depend on its own points alone: cut into parts run side by side,
+    # the graph must give exactly what one run gives, and so the same boxes.
+    one, four = (Pipeline(provider="cpu", precision="fp32", threads=t) for t in (1, 4))
+    assert (one.vfe_parts, four.vfe_parts) == (1, 4)
+    for fid in SAMPLE_IDS:
+        points = kitti.read_velodyne(kitti.FramePaths(kitti_root, fid).velodyne)
+        vox = one.prepare(points).voxels
+        assert len(vfe_parts(vox.num_points, 4)) >= 3  # a KITTI frame (6k-15k voxels) is cut
+        np.testing.assert_array_equal(four._features(vox), one._features(vox))
+        a, b = one.detect(points).detections, four.detect(points).detections
+        np.testing.assert_array_equal(a.boxes, b.boxes)
+        np.testing.assert_array_equal(a.scores, b.scores)
 
 
 def test_on_openvino_the_vfe_runs_on_the_cpu_ep(monkeypatch, pipeline, cloud):
