@@ -214,7 +214,14 @@ class Pipeline:
     """The two graphs of a bundle on one runtime, plus the NumPy steps around them."""
 
     def __init__(self, bundle: Bundle | str | os.PathLike | None = None, provider: str = "auto",
-                 precision: str = "auto", threads: int | None = None):
+                 precision: str = "auto", threads: int | None = None,
+                 vfe_parts: int | None = None):
+        """threads: onnxruntime / OpenVINO threads of 3dnet (None: all cores); vfe_parts: the
+        VFE graph's runs side by side (_features; None: one per thread on the OpenVINO
+        runtime, one elsewhere)."""
+        if vfe_parts is not None and (isinstance(vfe_parts, bool) or int(vfe_parts) < 1):
+            raise ValueError(f"vfe_parts must be an integer >= 1, got {vfe_parts!r}")
+        self._vfe_parts_asked = vfe_parts
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.config: Config = self.bundle.config
         candidates = runtime_candidates(provider, precision, self.bundle)
@@ -241,9 +248,16 @@ class Pipeline:
         net = graph_session(files["3dnet"], "3dnet", provider, precision, threads)
         self.provider, self.precision, self.graph_files = provider, precision, files
         self._vfe, self._net = vfe, net
-        # On the CPU the VFE's runs are single-threaded (graph_session), so the cores it would
-        # leave idle each take a part of the voxels instead (_features); a GPU runs it whole.
-        self.vfe_parts = 1 if provider == "cuda" else max(1, threads or _cores())
+        # The VFE's runs are single-threaded (graph_session), so on the OpenVINO runtime the
+        # cores it would leave idle each take a part of the voxels (_features): served, its
+        # stage fell 4.3-4.5 -> 2.8-2.9 ms. Not on the CPU EP: 3dnet's onnxruntime workers spin
+        # on after each run (3dnet needs that spinning: 1.5x slower without it here), and a
+        # second VFE part, competing with them for a core, was 0.5 ms slower than one run
+        # (docs/performance.md). A GPU runs it whole.
+        parts = self._vfe_parts_asked
+        if parts is None:
+            parts = max(1, threads or _cores()) if provider == "openvino" else 1
+        self.vfe_parts = int(parts)
         self._vfe_pool = (ThreadPoolExecutor(self.vfe_parts - 1, thread_name_prefix="yolo3d-vfe")
                           if self.vfe_parts > 1 else None)
 
@@ -362,8 +376,8 @@ class Pipeline:
     def _features(self, vox: Voxels) -> np.ndarray:
         """vfe.onnx: the voxels' points (P, 7) -> voxel features (V, C).
 
-        With several cores, the voxels are cut into `vfe_parts` runs (vfe_parts) and the graph
-        runs once per part, side by side (onnxruntime lets go of the GIL while it runs). A
+        With vfe_parts > 1 the voxels are cut into up to that many runs (`vfe_parts`) and the
+        graph runs once per part, side by side (onnxruntime lets go of the GIL while it runs). A
         voxel's features depend on its own points alone and each row's arithmetic does not
         depend on the batch, so the result is bit for bit that of one run (tests), and each run
         keeps the one thread that the graph's ScatterND 'max' needs (graph_session)."""

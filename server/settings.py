@@ -21,9 +21,9 @@ class Settings(BaseSettings):
     provider: Provider = Field(default="auto", description="auto, cuda, openvino or cpu")
     precision: Precision = Field(default="auto", description="auto, fp32, fp16, bf16 or int8")
     threads: int | None = Field(default=None, ge=1,
-                                description="onnxruntime threads of the 3dnet graph, and the parts "
-                                            "the VFE graph runs in side by side, one thread each "
-                                            "(default: all cores)")
+                                description="onnxruntime threads of the 3dnet graph (default: all "
+                                            "cores; the VFE's kernels run on one, and on the "
+                                            "OpenVINO runtime in one part a thread, side by side)")
     api_key: SecretStr | None = Field(default=None,
                                       description="when set, /v1/* needs 'Authorization: Bearer KEY'")
     # Inference runs one at a time by default: each run already uses every core, so two at once

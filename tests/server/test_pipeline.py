@@ -107,13 +107,16 @@ def test_vfe_parts_are_contiguous_runs_of_about_equal_points():
     assert list(vfe_parts(skewed, 2, min_voxels=2048)) == [0, 2048, 15_000]
     assert list(vfe_parts(np.ones(3_000, dtype=np.int64), 2, min_voxels=2048)) == [0, 3_000]
     assert list(vfe_parts(even, 1)) == [0, 15_000]
+    for bad in (0, -1, True):
+        with pytest.raises(ValueError, match="vfe_parts"):
+            Pipeline(provider="cpu", precision="fp32", vfe_parts=bad)
 
 
 def test_the_vfe_in_parts_gives_the_bits_of_one_run(kitti_root):
     # Each voxel's features depend on its own points alone: cut into parts run side by side,
     # the graph must give exactly what one run gives, and so the same boxes.
-    one, four = (Pipeline(provider="cpu", precision="fp32", threads=t) for t in (1, 4))
-    assert (one.vfe_parts, four.vfe_parts) == (1, 4)
+    one, four = (Pipeline(provider="cpu", precision="fp32", vfe_parts=k) for k in (None, 4))
+    assert (one.vfe_parts, four.vfe_parts) == (1, 4)  # the CPU EP runs it whole unless asked
     for fid in SAMPLE_IDS:
         points = kitti.read_velodyne(kitti.FramePaths(kitti_root, fid).velodyne)
         vox = one.prepare(points).voxels
@@ -139,8 +142,9 @@ def test_on_openvino_the_vfe_runs_on_the_cpu_ep(monkeypatch, pipeline, cloud):
 
     monkeypatch.setattr(ort, "get_available_providers", lambda: [OV, CPU])
     monkeypatch.setattr(module, "graph_session", recording)
-    p = Pipeline(provider="openvino", precision="bf16")
+    p = Pipeline(provider="openvino", precision="bf16", threads=2)
     assert asked == {"vfe": ("cpu", "vfe.onnx"), "3dnet": ("openvino", "3dnet.onnx")}
+    assert p.vfe_parts == 2  # one VFE part a thread beside OpenVINO's 3dnet
     assert p.runtime == "OpenVINOExecutionProvider bf16"
     np.testing.assert_array_equal(p.detect(cloud).detections.scores,
                                   pipeline.detect(cloud).detections.scores)
