@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from yolo3d.model.config import Config
+from yolo3d.model.voxelize import rows_in_range
 
 # The band around the last plane that a candidate must lie in to refit it, in units of
 # ground_inlier: wide at first, so that a slope the flat start misses by a metre at 50 m is
@@ -49,20 +50,29 @@ def flat_ground(config: Config) -> Plane:
 def fit_ground(points: np.ndarray, config: Config) -> Plane:
     """points (N, >=3) -> the ground Plane (the flat road where too little of it is seen).
 
-    Only points inside the config's x / y range count, at any height, non-finite ones never."""
+    Only points inside the config's x / y range count, at any height under 1 km; a row with a
+    NaN or an infinity in x, y, z or reflectance never does (nor does the voxelizer keep it)."""
     flat = flat_ground(config)
     if len(points) == 0:
         return flat
-    pts = np.asarray(points, dtype=np.float32)
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    # Whole rows as one 16-byte item each (as the voxelizer moves them): one range test over
+    # (N, 4), one gather of the rows kept. x and y in range, |z| < 1 km (which also drops the
+    # infinities); NaN in any column fails, as the voxelizer drops such a row too.
+    pts = np.asarray(points)
+    if pts.shape[1] < 4:  # x, y, z alone: a reflectance column to make whole rows
+        pts = np.column_stack([pts, np.zeros(len(pts))])
+    pts = np.ascontiguousarray(pts[:, :4], dtype=np.float32)
     (x0, x1), (y0, y1), cell = config.x_range, config.y_range, config.ground_cell
-    # NaN fails every comparison; abs(z) < 1 km also drops the infinities.
-    keep = np.flatnonzero((x >= x0) & (x < x1) & (y >= y0) & (y < y1) & (np.abs(z) < 1e3))
-    x, y, z = x[keep], y[keep], z[keep]
+    lo = np.array([x0, y0, np.nextafter(np.float32(-1e3), np.float32(0)), -np.inf], np.float32)
+    hi = np.array([x1, y1, 1e3, np.inf], dtype=np.float32)
+    kept = pts.reshape(-1).view(np.complex128)[rows_in_range(pts, lo, hi)]
+    kept = kept.view(np.float32).reshape(-1, 4)
+    x, y, z = kept[:, 0], kept[:, 1], kept[:, 2]
     cols = int(np.ceil((x1 - x0) / cell))
     rows = int(np.ceil((y1 - y0) / cell))
-    index = (np.minimum(((y - y0) * (1 / cell)).astype(np.int64), rows - 1) * cols
-             + np.minimum(((x - x0) * (1 / cell)).astype(np.int64), cols - 1))
+    # float32 arithmetic as NumPy does it for a float32 array and a Python float; int32 holds
+    # any cell number (rows * cols is a few hundred).
+    index = _cell_of(y, y0, cell, rows) * cols + _cell_of(x, x0, cell, cols)
     lowest = np.full(rows * cols, np.inf, dtype=np.float32)
     np.minimum.at(lowest, index, z)
     # The lowest point's own x, y (the cell centre would tilt the plane at the cloud's edge);
@@ -92,6 +102,14 @@ def fit_ground(points: np.ndarray, config: Config) -> Plane:
         if inlier.any():
             coef[2] = offset[inlier].mean()
     return Plane(float(a), float(b), float(coef[2]))
+
+
+def _cell_of(v: np.ndarray, v0: float, cell: float, n: int) -> np.ndarray:
+    """(M,) float32 coordinates at or above v0 -> (M,) int32 cell numbers 0..n-1."""
+    buf = np.subtract(v, np.float32(v0), dtype=np.float32)
+    np.multiply(buf, np.float32(1 / cell), out=buf)
+    out = buf.astype(np.int32)
+    return np.minimum(out, n - 1, out=out)
 
 
 def level_points(points: np.ndarray, config: Config) -> tuple[np.ndarray, Plane]:

@@ -128,7 +128,7 @@ def voxelize(points: np.ndarray, config: Config) -> Voxels:
 
     lo, hi = _range_bounds(config)
     # A 16-byte complex item is one whole point: gathers and compactions move points as units.
-    inside = _points_as_items(pts)[_in_range(pts, lo, hi)]
+    inside = _points_as_items(pts)[rows_in_range(pts, lo, hi)]
     m = len(inside)
     if m == 0:
         return _empty(t, n, nonfinite)
@@ -272,8 +272,9 @@ def _columnwise(ufunc, a: np.ndarray, col: np.ndarray, out: np.ndarray) -> np.nd
     return out
 
 
-def _in_range(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """(N, 4) float32 -> (N,) bool: lo <= p < hi in every column (NaN fails every test)."""
+def rows_in_range(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """pts (N, 4) float32 C-contiguous, lo, hi (4,) float32 -> (N,) bool: lo <= p < hi in
+    every column (NaN fails every test). Also the ground fit's (model/ground.py)."""
     ok = _columnwise(np.greater_equal, pts, lo, np.empty(pts.shape, dtype=bool))
     ok &= _columnwise(np.less, pts, hi, np.empty(pts.shape, dtype=bool))
     # Four True bytes side by side read as one uint32 0x01010101: one compare per point.

@@ -102,8 +102,14 @@ def test_non_finite_points_do_not_move_the_plane(kitti_root):
     spoilt = points.copy()
     spoilt[::97, 2] = np.nan
     spoilt[1::97, 2] = -np.inf
-    clean = np.delete(points, np.r_[0:len(points):97, 1:len(points):97], axis=0)
+    spoilt[2::97, 3] = np.nan  # a point the voxelizer drops for its reflectance: not ground either
+    spoilt[3::97, 0] = np.inf
+    clean = np.delete(points, np.r_[0:len(points):97, 1:len(points):97, 2:len(points):97,
+                                    3:len(points):97], axis=0)
     assert fit_ground(spoilt, LEVEL) == fit_ground(clean, LEVEL)
+    assert fit_ground(clean, LEVEL) != fit_ground(points, LEVEL)  # those rows did count there
+    # x, y, z alone (no reflectance column) give the plane of the same rows with one.
+    assert fit_ground(clean[:, :3], LEVEL) == fit_ground(clean, LEVEL)
 
 
 def test_a_steep_plane_is_capped_at_the_max_slope():

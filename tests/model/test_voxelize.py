@@ -207,7 +207,7 @@ def test_range_test_is_the_same_in_the_blocks_and_the_remainder(n):
     highs = np.array([cfg.x_range[1], cfg.y_range[1], cfg.z_range[1]])
     xyz = pts[:, :3].astype(np.float64)
     expected = ((xyz >= lows) & (xyz < highs)).all(axis=1) & np.isfinite(pts[:, 3])
-    got = vz._in_range(pts, *vz._range_bounds(cfg))
+    got = vz.rows_in_range(pts, *vz._range_bounds(cfg))
     assert got.shape == (n,) and np.array_equal(got, expected)
     v = voxelize(pts, cfg)
     assert v.points_kept == expected.sum()
