@@ -141,21 +141,22 @@ def vfe_inputs(vox: Voxels) -> dict[str, np.ndarray]:
     return {"points": vox.points, "voxel_of": vox.voxel_of, "num_points": vox.num_points}
 
 
-def vfe_parts(num_points: np.ndarray, parts: int,
-              min_voxels: int = VFE_MIN_VOXELS_PER_PART) -> np.ndarray:
+def split_voxels(num_points: np.ndarray, parts: int,
+                 min_voxels: int = VFE_MIN_VOXELS_PER_PART) -> np.ndarray:
     """num_points (V,) -> voxel bounds (k + 1,) int64, 0 = b_0 < ... < b_k = V: k <= parts
     contiguous runs of voxels holding about equal numbers of points, none of fewer than
     min_voxels voxels (k = 1, the whole, for a small cloud or parts = 1)."""
-    v = len(num_points)
-    k = max(1, min(int(parts), v // max(int(min_voxels), 1)))
+    v, m = len(num_points), max(int(min_voxels), 1)
+    k = max(1, min(int(parts), v // m))
     if k == 1:
         return np.array([0, v], dtype=np.int64)
     ends = np.cumsum(num_points, dtype=np.int64)
-    # The first voxel whose points reach each k-th of the total starts the next part; the
-    # clip keeps every part at least min_voxels long on a skewed cloud.
-    cuts = np.searchsorted(ends, ends[-1] * np.arange(1, k) / k, side="right")
-    lo = min_voxels * np.arange(1, k)
-    cuts = np.clip(cuts, lo, v - min_voxels * np.arange(k - 1, 0, -1))
+    # The first voxel whose points reach each k-th of the total starts the next part. Taken
+    # less i * m, the i-th cut may only grow and stays in 0..v - k m: put back, every part
+    # then holds at least m voxels, however skewed the cloud.
+    i = np.arange(1, k)
+    cuts = np.searchsorted(ends, ends[-1] * i / k, side="right") - i * m
+    cuts = np.clip(np.maximum.accumulate(cuts), 0, v - k * m) + i * m
     return np.concatenate([[0], cuts, [v]]).astype(np.int64)
 
 
@@ -376,12 +377,12 @@ class Pipeline:
     def _features(self, vox: Voxels) -> np.ndarray:
         """vfe.onnx: the voxels' points (P, 7) -> voxel features (V, C).
 
-        With vfe_parts > 1 the voxels are cut into up to that many runs (`vfe_parts`) and the
+        With vfe_parts > 1 the voxels are cut into up to that many runs (`split_voxels`) and the
         graph runs once per part, side by side (onnxruntime lets go of the GIL while it runs). A
         voxel's features depend on its own points alone and each row's arithmetic does not
         depend on the batch, so the result is bit for bit that of one run (tests), and each run
         keeps the one thread that the graph's ScatterND 'max' needs (graph_session)."""
-        bounds = vfe_parts(vox.num_points, self.vfe_parts)
+        bounds = split_voxels(vox.num_points, self.vfe_parts)
         if len(bounds) == 2:
             return self._vfe.run(None, vfe_inputs(vox))[0]
         rest = [self._vfe_pool.submit(self._vfe.run, None, vfe_part_inputs(vox, a, b))

@@ -10,7 +10,7 @@ from yolo3d.model import kitti
 from yolo3d.model.results import detections_to_labels
 from yolo3d.server.bundle import load_bundle
 from yolo3d.server.pipeline import (Pipeline, RuntimeUnavailable, resolve_runtime, runtime_candidates,
-                                    vfe_parts)
+                                    split_voxels)
 
 CPU, OV, CUDA = "CPUExecutionProvider", "OpenVINOExecutionProvider", "CUDAExecutionProvider"
 
@@ -88,13 +88,15 @@ def test_the_vfe_runs_on_one_thread_whatever_was_asked(cloud):
         np.testing.assert_array_equal(again.scores, first.scores)
 
 
-def test_vfe_parts_are_contiguous_runs_of_about_equal_points():
+def test_split_voxels_into_contiguous_runs_of_about_equal_points():
     rng = np.random.default_rng(0)
     even = rng.integers(1, 17, 15_000)
     skewed = np.r_[np.full(3_000, 16), np.ones(12_000, dtype=np.int64)]  # the dense voxels first
-    for num in (even, skewed):
+    # Dense in the middle: equal shares of the points would cut there twice, 300 voxels apart.
+    middle = np.r_[np.ones(6_000, dtype=np.int64), np.full(300, 16), np.ones(6_000, dtype=np.int64)]
+    for num in (even, skewed, middle):
         for parts in (1, 2, 3, 4, 8):
-            b = vfe_parts(num, parts, min_voxels=2048)
+            b = split_voxels(num, parts, min_voxels=2048)
             k = len(b) - 1
             assert k == min(parts, len(num) // 2048)
             assert b[0] == 0 and b[-1] == len(num)
@@ -104,9 +106,9 @@ def test_vfe_parts_are_contiguous_runs_of_about_equal_points():
                 ends = np.r_[0, np.cumsum(num)][b]
                 assert np.abs(np.diff(ends) - num.sum() / k).max() <= 16
     # The skewed cloud's equal cut would leave its first part under the minimum: it is moved.
-    assert list(vfe_parts(skewed, 2, min_voxels=2048)) == [0, 2048, 15_000]
-    assert list(vfe_parts(np.ones(3_000, dtype=np.int64), 2, min_voxels=2048)) == [0, 3_000]
-    assert list(vfe_parts(even, 1)) == [0, 15_000]
+    assert list(split_voxels(skewed, 2, min_voxels=2048)) == [0, 2048, 15_000]
+    assert list(split_voxels(np.ones(3_000, dtype=np.int64), 2, min_voxels=2048)) == [0, 3_000]
+    assert list(split_voxels(even, 1)) == [0, 15_000]
     for bad in (0, -1, True):
         with pytest.raises(ValueError, match="vfe_parts"):
             Pipeline(provider="cpu", precision="fp32", vfe_parts=bad)
@@ -120,7 +122,7 @@ def test_the_vfe_in_parts_gives_the_bits_of_one_run(kitti_root):
     for fid in SAMPLE_IDS:
         points = kitti.read_velodyne(kitti.FramePaths(kitti_root, fid).velodyne)
         vox = one.prepare(points).voxels
-        assert len(vfe_parts(vox.num_points, 4)) >= 3  # a KITTI frame (6k-15k voxels) is cut
+        assert len(split_voxels(vox.num_points, 4)) >= 3  # a KITTI frame (6k-15k voxels) is cut
         np.testing.assert_array_equal(four._features(vox), one._features(vox))
         a, b = one.detect(points).detections, four.detect(points).detections
         np.testing.assert_array_equal(a.boxes, b.boxes)
