@@ -68,7 +68,7 @@ class SynthFrame:
     """One synthetic frame.
 
     points (N, 4) float32 x, y, z, reflectance (LiDAR frame); ring (N,) int beam index (0 top);
-    point_object (N,) int object index or -1; labels: kitti.Labels (camera frame, KITTI lines,
+    point_object (N,) int object index, or -1 (scene.BACKGROUND), -4 (scene.FURNITURE); labels: kitti.Labels (camera frame, KITTI lines,
     labelled objects first, then DontCare); calib: kitti.Calib; boxes (K, 7) LiDAR boxes of every
     object in the scene; classes (K,) str; object_points (K,) points inside each object's own
     box; visible_share (K,) share of the object's rays that reached it (NaN when none met it);

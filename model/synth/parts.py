@@ -60,10 +60,11 @@ class Placer:
         self.occupied.append((x, y, 0.5 * np.hypot(l, w)))
         return obj
 
-    def clutter(self, x: float, y: float, yaw: float, parts, radius: float) -> None:
-        """The same parts as `object`, but background: no label, no object id; its footprint
-        (a disc of `radius` m) is taken."""
-        self._put(x, y, yaw, parts, BACKGROUND)
+    def clutter(self, x: float, y: float, yaw: float, parts, radius: float,
+                obj: int = BACKGROUND) -> None:
+        """The same parts as `object`, but unlabelled (obj: BACKGROUND or FURNITURE); its
+        footprint (a disc of `radius` m) is taken."""
+        self._put(x, y, yaw, parts, obj)
         self.occupied.append((x, y, radius))
 
     def _put(self, x: float, y: float, yaw: float, parts, obj: int) -> float:

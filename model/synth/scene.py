@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 BACKGROUND = -1  # object id of primitives that are not labelled objects
+FURNITURE = -4  # the same, for street furniture (never labelled; kept apart so it can be found)
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from yolo3d.model.synth.intersect import hit_boxes, hit_cylinders, hit_ellipsoids, hit_ground
-from yolo3d.model.synth.scene import BACKGROUND, Scene
+from yolo3d.model.synth.scene import BACKGROUND, FURNITURE, Scene
 
 # HDL-64E-like elevation table (degrees), beam 0 the highest: an upper block of 32 lasers at
 # 1/3 degree spacing and a lower block of 32 at about 1/2 degree, spanning +2.0 .. -24.9 deg.
@@ -300,7 +300,7 @@ def cast(scene: Scene, sensor: Sensor, rng: np.random.Generator, phase: float | 
     points = np.concatenate([xyz, refl[:, None]], axis=1).astype(np.float32)
     return Scan(points=points, ring=beam.astype(np.int16),
                 column=(ray % sensor.n_columns).astype(np.int32),
-                obj=np.where(obj >= 0, obj, BACKGROUND).astype(np.int32),
+                obj=np.where((obj >= 0) | (obj == FURNITURE), obj, BACKGROUND).astype(np.int32),
                 rays_total=rays_total, rays_visible=rays_visible, phase=phase)
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from yolo3d.model import iou
 from yolo3d.model.synth.parts import SIZES, Placer, bicycle_parts, place
-from yolo3d.model.synth.scene import Ground, SceneBuilder
+from yolo3d.model.synth.scene import FURNITURE, Ground, SceneBuilder
 from yolo3d.model.synth.sensor import SENSOR
 
 SCENE_TYPES = ("city", "residential", "road")
@@ -262,6 +262,13 @@ def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.ran
     wins). Real false positives sit on exactly such things: bicycle racks and bins read as
     cyclists and pedestrians, skips and low walls as cars."""
     ground = sb.ground
+
+    def box(*args, **kw) -> None:  # every piece under the FURNITURE id, so it can be told apart
+        sb.box(*args, **kw, obj=FURNITURE)
+
+    def cylinder(*args, **kw) -> None:
+        sb.cylinder(*args, **kw, obj=FURNITURE)
+
     taken = [iou.lidar_to_bev(np.array(pl.boxes, dtype=np.float64).reshape(-1, 7))]
 
     def fits(s: float, u: float, along: float, across: float) -> bool:
@@ -297,14 +304,15 @@ def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.ran
                     hs = s + (k + 0.5) * pitch
                     for du in (-0.3, 0.3):
                         hx, hy = road.to_xy(hs, u + du)
-                        sb.cylinder(hx, hy, zg(hx, hy) - 0.05, zg(hx, hy) + 0.8, 0.025, albedo=0.5)
+                        cylinder(hx, hy, zg(hx, hy) - 0.05, zg(hx, hy) + 0.8, 0.025, albedo=0.5)
                     hx, hy = road.to_xy(hs, u)
-                    sb.box((hx, hy, zg(hx, hy) + 0.8), (0.05, 0.65, 0.05), yaw=road.psi, albedo=0.5)
+                    box((hx, hy, zg(hx, hy) + 0.8), (0.05, 0.65, 0.05), yaw=road.psi, albedo=0.5)
                     if rng.random() < 0.6:
                         # Parked without a rider, which KITTI does not label a Cyclist.
                         bx, by = road.to_xy(hs + 0.15, u + float(rng.normal(0, 0.1)))
                         yaw = road.psi + np.pi / 2 + float(rng.normal(0, 0.1)) + np.pi * float(rng.random() < 0.5)
-                        pl.clutter(float(bx), float(by), yaw, bicycle_parts(float(rng.uniform(1.6, 1.8)), 0.6), 0.0)
+                        pl.clutter(float(bx), float(by), yaw, bicycle_parts(float(rng.uniform(1.6, 1.8)), 0.6), 0.0,
+                               obj=FURNITURE)
             elif what == "bollards":  # a row at the kerb
                 count, gap = int(rng.integers(3, 10)), float(rng.uniform(1.2, 2.5))
                 u = side * (road.half + 0.3)
@@ -314,18 +322,18 @@ def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.ran
                 alb = float(rng.uniform(0.3, 0.8))
                 for k in range(count):
                     bx, by = road.to_xy(s + k * gap, u)
-                    sb.cylinder(bx, by, zg(bx, by) - 0.05, zg(bx, by) + top, r, albedo=alb)
+                    cylinder(bx, by, zg(bx, by) - 0.05, zg(bx, by) + top, r, albedo=alb)
             elif what == "bin":
                 r = float(rng.uniform(0.22, 0.35))
                 if not fits(s, u, 2 * r, 2 * r):
                     continue
-                sb.cylinder(x, y, zg(x, y) - 0.05, zg(x, y) + float(rng.uniform(0.8, 1.15)), r,
+                cylinder(x, y, zg(x, y) - 0.05, zg(x, y) + float(rng.uniform(0.8, 1.15)), r,
                             albedo=float(rng.uniform(0.1, 0.5)))
             elif what == "cabinet":  # a utility cabinet, a pedestrian's height
                 l, w, h = float(rng.uniform(0.5, 1.3)), float(rng.uniform(0.3, 0.6)), float(rng.uniform(1.0, 1.7))
                 if not fits(s, u, l, w):
                     continue
-                sb.box((x, y, zg(x, y) + h / 2 - 0.05), (l, w, h + 0.1), yaw=road.psi,
+                box((x, y, zg(x, y) + h / 2 - 0.05), (l, w, h + 0.1), yaw=road.psi,
                        albedo=float(rng.uniform(0.2, 0.6)))
             elif what == "wall":  # a low wall or a wall's end, along or across the sidewalk's back
                 length, hgt, thick = float(rng.uniform(1.5, 6.0)), float(rng.uniform(0.5, 1.4)), float(rng.uniform(0.2, 0.45))
@@ -335,13 +343,13 @@ def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.ran
                 if not fits(s, u, *dims):
                     continue
                 x, y = road.to_xy(s, u)
-                sb.box((x, y, zg(x, y) + hgt / 2 - 0.1), (*dims, hgt + 0.2), yaw=road.psi,
+                box((x, y, zg(x, y) + hgt / 2 - 0.1), (*dims, hgt + 0.2), yaw=road.psi,
                        albedo=float(rng.uniform(0.25, 0.55)))
             else:  # an advertising column: a pedestrian's height, twice its girth
                 r = float(rng.uniform(0.45, 0.7))
                 if not fits(s, u, 2 * r, 2 * r):
                     continue
-                sb.cylinder(x, y, zg(x, y) - 0.05, zg(x, y) + float(rng.uniform(2.4, 3.0)), r,
+                cylinder(x, y, zg(x, y) - 0.05, zg(x, y) + float(rng.uniform(2.4, 3.0)), r,
                             albedo=float(rng.uniform(0.3, 0.7)))
     # Skips and containers in the parking strips: a car's footprint without a car's shape.
     for u in road.parking:
@@ -351,7 +359,7 @@ def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.ran
             if road.in_cross(s, 3 + l / 2) or not fits(s, u, l, w):
                 continue
             x, y = road.to_xy(s, u)
-            sb.box((x, y, zg(x, y) + h / 2 - 0.05), (l, w, h + 0.1), yaw=road.psi,
+            box((x, y, zg(x, y) + h / 2 - 0.05), (l, w, h + 0.1), yaw=road.psi,
                    albedo=float(rng.uniform(0.1, 0.5)))
 
 

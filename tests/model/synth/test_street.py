@@ -2,6 +2,7 @@
 import numpy as np
 
 from yolo3d.model.synth import street
+from yolo3d.model.synth.scene import FURNITURE
 
 
 def test_roads_rise_and_dip_ahead_within_the_z_range():
@@ -19,6 +20,23 @@ def test_roads_rise_and_dip_ahead_within_the_z_range():
 
 
 # ---- street furniture --------------------------------------------------------------------
+
+def test_no_furniture_point_lies_in_a_labelled_box():
+    from yolo3d.model import geometry
+    from yolo3d.model.synth.frame import generate_frame
+
+    counts = []
+    for i in range(6):
+        plain, furnished = generate_frame(5, i), generate_frame(5, i, furniture=True)
+        assert not np.any(plain.point_object == FURNITURE)
+        mine = furnished.point_object == FURNITURE
+        counts.append(int(mine.sum()))
+        # Range noise and all, a piece 0.3 m clear of every box leaves no point inside one
+        # (which would teach the model that part of an object is clutter).
+        inside = geometry.points_in_boxes(furnished.points[mine], furnished.boxes)
+        assert not inside.any()
+    assert sum(c > 100 for c in counts) >= 4  # most frames have some
+
 
 def _scenes(i: int):
     """Frame i's street without and with furniture: (scene, boxes, classes, kind) each."""
@@ -52,7 +70,7 @@ def test_furniture_is_unlabelled_clutter_on_the_same_street():
         nb, nc = len(plain.box_centre), len(plain.cyl_centre)
         assert np.array_equal(furnished.box_centre[:nb], plain.box_centre)
         assert np.array_equal(furnished.cyl_centre[:nc], plain.cyl_centre)
-        assert np.all(furnished.box_obj[nb:] == -1) and np.all(furnished.cyl_obj[nc:] == -1)
+        assert np.all(furnished.box_obj[nb:] == FURNITURE) and np.all(furnished.cyl_obj[nc:] == FURNITURE)
         extra = _footprints(furnished, nb, nc)
         if len(boxes) and len(extra):
             assert iou.rect_intersection_area(extra, iou.lidar_to_bev(boxes)).max() == 0.0
