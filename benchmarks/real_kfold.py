@@ -132,9 +132,17 @@ def evaluate(pred: Path, split: Path, out: Path, opts) -> dict:
     return json.loads(out.read_text())["ap"]["strict"]
 
 
+def fold_eval(work: Path, fold: Path, opts) -> dict:
+    """A fold's own evaluation (its eval.json, made once): the AP of its model on its drives."""
+    out = work / "eval.json"
+    if out.exists():
+        return json.loads(out.read_text())["ap"]["strict"]
+    return evaluate(work / "val", fold / "val.txt", out, opts)
+
+
 def recipe_row(name: str, opts) -> dict | None:
-    """Train and predict the recipe's folds (those of --train-only), then evaluate; None while
-    some fold is not done yet (another process has it)."""
+    """Train, predict and evaluate the recipe's folds (those of --train-only), then pool them;
+    None while some fold is not done yet (another process has it)."""
     recipe = RECIPES[name]
     base = Path(opts.out) / name
     folds = sorted(Path(opts.folds).glob("fold*"))
@@ -145,9 +153,11 @@ def recipe_row(name: str, opts) -> dict | None:
         work.mkdir(parents=True, exist_ok=True)
         checkpoint = fold_model(recipe, fold, work, opts)
         shutil.rmtree(work / "val", ignore_errors=True)
+        (work / "eval.json").unlink(missing_ok=True)  # a fold trained again is scored again
         run([*YOLO3D, "predict", "--checkpoint", checkpoint, "--data", opts.data,
              "--split", fold / "val.txt", "--out", work / "val", "--device", "cpu"],
             work / "predict.log")
+        fold_eval(work, fold, opts)  # so a --train-only run leaves its fold's figures
         (work / "done").touch()
     if not all((base / fold.name / "done").exists() for fold in folds):
         return None
@@ -157,8 +167,7 @@ def recipe_row(name: str, opts) -> dict | None:
     for fold in folds:
         for file in (base / fold.name / "val").glob("*.txt"):
             shutil.copy(file, pooled / file.name)
-        per_fold.append(evaluate(base / fold.name / "val", fold / "val.txt",
-                                 base / fold.name / "eval.json", opts))
+        per_fold.append(fold_eval(base / fold.name, fold, opts))
     every = base / "all.txt"
     every.write_text("".join((f / "val.txt").read_text() for f in folds))
     return {"pooled": evaluate(pooled, every, base / "oof_eval.json", opts),
