@@ -85,6 +85,9 @@ RECIPES["negatives"] = {**RECIPES["height"],
 # streets (seed 100) with unlabelled street furniture, `yolo3d synth --out
 # runs/synth300_furniture --frames 300 --seed 100 --val-fraction 0.1 --furniture`.
 RECIPES["furniture"] = {**RECIPES["stride4"], "synthetic": "runs/synth300_furniture"}
+# The stride-4 row trained 4x as long (48 epochs of 38 steps: 1,824 steps): the model card
+# finds it underfit at 456 (its Car 3D on its own training frames is below the 3-fold's).
+RECIPES["stride4_long"] = {**RECIPES["stride4"], "epochs": 48}
 SHOWN = [("Car", "bbox"), ("Car", "bev"), ("Car", "3d"), ("Car", "aos"),
          ("Pedestrian", "bev"), ("Pedestrian", "3d"), ("Cyclist", "bev"), ("Cyclist", "3d")]
 
