@@ -150,6 +150,20 @@ class Up(nn.Module):
         return torch.cat([up, skip], dim=1)
 
 
+# The modules each kind of layer adds to ThreeDNet.body (a conv: Conv2d, BatchNorm2d, LeakyReLU),
+# for what must find a layer's weights by their index there (--init's renumbering).
+BODY_MODULES = {"conv": 3, "pool": 1, "up": 1}
+
+
+def body_index(layers) -> list[int]:
+    """config.net_layers -> the index in ThreeDNet.body of each layer's first module."""
+    out, index = [], 0
+    for layer in layers:
+        out.append(index)
+        index += BODY_MODULES[layer[0]]
+    return out
+
+
 class ThreeDNet(nn.Module):
     """YOLOv2-style CNN: thesis Table 4.1 layers from config.net_layers, then a 1x1 head."""
 

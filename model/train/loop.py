@@ -30,7 +30,7 @@ from yolo3d.model.checkpoint import load_checkpoint, save_checkpoint
 from yolo3d.model.coding import decode_head, make_anchors
 from yolo3d.model.config import Config
 from yolo3d.model.eval.evaluation import evaluate_labels
-from yolo3d.model.networks import Up, Yolo3D
+from yolo3d.model.networks import Up, Yolo3D, body_index
 from yolo3d.model.predict import predict_frames, resolve_device
 from yolo3d.model.results import split_frame_ids
 from yolo3d.model.train.dataset import KittiDataset, collate
@@ -316,32 +316,27 @@ def _renumber_body(weights: dict, old: Config, new: Config) -> bool:
     """Where this 3DNet body holds the checkpoint's convolutions, or the first of them, and
     differs in its pools or 'up' layers (a finer or coarser head, a shorter tail), rename the
     checkpoint's body weights to this body's module indices (nn.Sequential numbers the pools
-    too) and drop those of convolutions it lacks. -> whether anything was renamed."""
+    too) and drop those of convolutions it lacks and of the checkpoint's 'up' layers (an 'up'
+    of this body starts afresh: _fresh_ups). -> whether anything was renamed."""
     def convs(layers: tuple) -> list:
         return [layer for layer in layers if layer[0] == "conv"]
 
     kept = convs(new.net_layers)
     if old.net_layers == new.net_layers or convs(old.net_layers)[:len(kept)] != kept:
         return False
-    # As networks.ThreeDNet builds its body: a conv layer is a (Conv2d, BatchNorm2d,
-    # LeakyReLU) triple, a pool one module.
-    def starts(layers: tuple) -> list[int]:
-        index, out = 0, []
-        for layer in layers:
-            if layer[0] == "conv":
-                out.append(index)
-            index += 3 if layer[0] == "conv" else 1
-        return out
 
-    old_starts = starts(old.net_layers)
-    moved = dict(zip(old_starts, starts(new.net_layers)))  # the convolutions both have
+    def conv_starts(layers: tuple) -> list[int]:
+        return [i for i, layer in zip(body_index(layers), layers) if layer[0] == "conv"]
+
+    old_index = body_index(old.net_layers)
+    moved = dict(zip(conv_starts(old.net_layers), conv_starts(new.net_layers)))  # both have
     renamed = {}
     for name, value in weights.items():
         parts = name.split(".")
         if name.startswith("net.body.") and len(parts) > 3:
             first = int(parts[2])
-            base = max(s for s in old_starts if s <= first)
-            if base not in moved:  # a convolution past the end of this shorter body
+            base = max(s for s in old_index if s <= first)  # the layer the module belongs to
+            if base not in moved:  # an 'up' (this body's start afresh), or a conv it lacks
                 continue
             parts[2] = str(moved[base] + first - base)
         renamed[".".join(parts)] = value

@@ -6,7 +6,8 @@ import torch
 
 from yolo3d.model.config import get_config
 from yolo3d.model.model_info import layer_table
-from yolo3d.model.networks import FeatureLearningNetwork, ThreeDNet, Up, Yolo3D, scatter_to_bev
+from yolo3d.model.networks import (FeatureLearningNetwork, ThreeDNet, Up, Yolo3D, body_index,
+                                   scatter_to_bev)
 
 
 def _voxels(n=50, t=8, seed=0):
@@ -114,6 +115,20 @@ def test_shapes_of_every_stage(preset):
 
 
 NECK = get_config("fast").net_layers + (("up", 64),)
+
+
+@pytest.mark.parametrize("preset,layers", [("paper", None), ("fast", None), ("fast", NECK)])
+def test_body_index_finds_each_layer_in_the_body(preset, layers):
+    # --init renumbers a checkpoint's body by these indices: they must be where ThreeDNet put
+    # each layer's first module.
+    cfg = get_config(preset)
+    cfg = cfg.replace(net_layers=layers) if layers else cfg
+    with torch.device("meta"):
+        body = ThreeDNet(cfg).body
+    kinds = {"conv": torch.nn.Conv2d, "pool": torch.nn.MaxPool2d, "up": Up}
+    index = body_index(cfg.net_layers)
+    assert all(isinstance(body[i], kinds[layer[0]]) for i, layer in zip(index, cfg.net_layers))
+    assert len(body) == index[-1] + (3 if cfg.net_layers[-1][0] == "conv" else 1)
 
 
 @pytest.mark.parametrize("preset,layers", [("paper", None), ("fast", None), ("fast", NECK)])

@@ -282,6 +282,20 @@ def test_two_data_sets_mixed_validated_on_both_and_fine_tuned(tiny_data, kitti_r
         ups = [k for k in mine if k not in init]
         assert ups and all(k.startswith("net.body.42.") for k in ups)
         assert torch.equal(mine["net.head.bias"], init["net.head.bias"]) == head_kept
+    # And back from a neck to a body without one (the stride-4 body): its convolutions carry
+    # over, its 'up' layer is left behind (it was mapped onto a convolution's index before).
+    # The 64-wide neck, whose head reads 128 channels, as the stride-4 body's does.
+    neck = cfg.replace(net_layers=cfg.net_layers + (("up", 64),))
+    run = train_module._start(neck, RunOptions(data=tiny_data, out=tmp_path / "n64b",
+                                               init=first / "last.pt", progress=False))
+    neck_pt = tmp_path / "neck.pt"
+    torch.save({**load_checkpoint(first / "last.pt"), "config": neck.to_dict(),
+                "model": run.model.state_dict()}, neck_pt)
+    back = train_module._start(finer, RunOptions(data=tiny_data, out=tmp_path / "back",
+                                                 init=neck_pt, progress=False))
+    ours = [m.weight for m in back.model.net.body if isinstance(m, torch.nn.Conv2d)]
+    theirs = [m.weight for m in run.model.net.body if isinstance(m, torch.nn.Conv2d)]
+    assert len(ours) == len(theirs) == 13 and all(torch.equal(a, b) for a, b in zip(ours, theirs))
     with pytest.raises(ValueError, match="2 --mix values for 3 data roots"):
         train_module._start(cfg, RunOptions(data=[tiny_data] * 3, mix=[1, 1], out=tmp_path / "y",
                                             progress=False))
