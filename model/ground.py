@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from yolo3d.model.config import Config
-from yolo3d.model.voxelize import rows_in_range
+from yolo3d.model.voxelize import items_as_points, points_as_items, rows_in_range
 
 # The band around the last plane that a candidate must lie in to refit it, in units of
 # ground_inlier: wide at first, so that a slope the flat start misses by a metre at 50 m is
@@ -65,8 +65,7 @@ def fit_ground(points: np.ndarray, config: Config) -> Plane:
     (x0, x1), (y0, y1), cell = config.x_range, config.y_range, config.ground_cell
     lo = np.array([x0, y0, np.nextafter(np.float32(-1e3), np.float32(0)), -np.inf], np.float32)
     hi = np.array([x1, y1, 1e3, np.inf], dtype=np.float32)
-    kept = pts.reshape(-1).view(np.complex128)[rows_in_range(pts, lo, hi)]
-    kept = kept.view(np.float32).reshape(-1, 4)
+    kept = items_as_points(points_as_items(pts)[rows_in_range(pts, lo, hi)])
     x, y, z = kept[:, 0], kept[:, 1], kept[:, 2]
     cols = int(np.ceil((x1 - x0) / cell))
     rows = int(np.ceil((y1 - y0) / cell))

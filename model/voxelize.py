@@ -128,7 +128,7 @@ def voxelize(points: np.ndarray, config: Config) -> Voxels:
 
     lo, hi = _range_bounds(config)
     # A 16-byte complex item is one whole point: gathers and compactions move points as units.
-    inside = _points_as_items(pts)[rows_in_range(pts, lo, hi)]
+    inside = points_as_items(pts)[rows_in_range(pts, lo, hi)]
     m = len(inside)
     if m == 0:
         return _empty(t, n, nonfinite)
@@ -230,12 +230,14 @@ def _count_nonfinite(pts: np.ndarray) -> int:
     return len(pts) - int(np.count_nonzero(np.isfinite(pts).all(axis=1)))
 
 
-def _points_as_items(pts: np.ndarray) -> np.ndarray:
-    """(N, 4) float32 C-contiguous -> (N,) complex128 view, one item per point (no copy)."""
+def points_as_items(pts: np.ndarray) -> np.ndarray:
+    """(N, 4) float32 C-contiguous -> (N,) complex128 view, one item per point (no copy): a
+    gather or a compaction then moves whole points (also the ground fit's)."""
     return pts.reshape(-1).view(np.complex128)
 
 
-def _items_as_points(items: np.ndarray) -> np.ndarray:
+def items_as_points(items: np.ndarray) -> np.ndarray:
+    """(M,) complex128 items -> (M, 4) float32 points (a view): points_as_items undone."""
     return items.view(np.float32).reshape(-1, 4)
 
 
@@ -293,7 +295,7 @@ def _voxel_key(items: np.ndarray, config: Config) -> np.ndarray:
     back with shifts and masks instead of divisions."""
     bits = _axis_bits(config)
     dtype = np.int32 if sum(bits) <= 31 else np.int64
-    p = _items_as_points(items)
+    p = items_as_points(items)
     key = None
     shift = 0
     for axis, (rng, size, n) in enumerate(
@@ -454,7 +456,7 @@ def _features(kept: np.ndarray, num: np.ndarray) -> tuple[np.ndarray, np.ndarray
     # The output first, below the temporaries: freeing those at the end then leaves a free
     # block the allocator keeps for the next frame rather than returning it to the system.
     rows = np.empty(k * 7 + 1, dtype=np.float32)
-    pts = _items_as_points(kept)
+    pts = items_as_points(kept)
     voxel_of = np.repeat(np.arange(v, dtype=np.int64), num)
     # bincount sums in float64, each voxel's points in slot order.
     centroid = np.zeros((v, 4), dtype=np.float32)
