@@ -222,13 +222,12 @@ class Pipeline:
         runtime, one elsewhere)."""
         if vfe_parts is not None and (isinstance(vfe_parts, bool) or int(vfe_parts) < 1):
             raise ValueError(f"vfe_parts must be an integer >= 1, got {vfe_parts!r}")
-        self._vfe_parts_asked = vfe_parts
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.config: Config = self.bundle.config
         candidates = runtime_candidates(provider, precision, self.bundle)
         for i, (prov, prec) in enumerate(candidates):
             try:
-                self._open(prov, prec, threads)
+                self._open(prov, prec, threads, vfe_parts)
                 break
             except RuntimeUnavailable as e:
                 if i == len(candidates) - 1:
@@ -237,7 +236,8 @@ class Pipeline:
         self._check_metadata()
         self.anchors = make_anchors(self.config)
 
-    def _open(self, provider: str, precision: str, threads: int | None) -> None:
+    def _open(self, provider: str, precision: str, threads: int | None,
+              vfe_parts: int | None) -> None:
         graph_precision = "fp32" if precision == "bf16" else precision
         files = {g: self.bundle.graph(graph_precision, g) for g in ("vfe", "3dnet")}
         # OpenVINO's ONNX reader refuses the VFE's ScatterND 'max', and that graph is a few
@@ -255,10 +255,9 @@ class Pipeline:
         # on after each run (3dnet needs that spinning: 1.5x slower without it here), and a
         # second VFE part, competing with them for a core, was 0.5 ms slower than one run
         # (docs/performance.md). A GPU runs it whole.
-        parts = self._vfe_parts_asked
-        if parts is None:
-            parts = max(1, threads or _cores()) if provider == "openvino" else 1
-        self.vfe_parts = int(parts)
+        if vfe_parts is None:
+            vfe_parts = max(1, threads or _cores()) if provider == "openvino" else 1
+        self.vfe_parts = int(vfe_parts)
         self._vfe_pool = (ThreadPoolExecutor(self.vfe_parts - 1, thread_name_prefix="yolo3d-vfe")
                           if self.vfe_parts > 1 else None)
 
