@@ -68,8 +68,8 @@ class SynthFrame:
     """One synthetic frame.
 
     points (N, 4) float32 x, y, z, reflectance (LiDAR frame); ring (N,) int beam index (0 top);
-    point_object (N,) int object index, or -1 (scene.BACKGROUND), -4 (scene.FURNITURE); labels: kitti.Labels (camera frame, KITTI lines,
-    labelled objects first, then DontCare); calib: kitti.Calib; boxes (K, 7) LiDAR boxes of every
+    point_object (N,) int object index, or -1 (scene.BACKGROUND), -4 (scene.FURNITURE);
+    labels: kitti.Labels (camera frame, KITTI lines, labelled objects first, then DontCare); calib: kitti.Calib; boxes (K, 7) LiDAR boxes of every
     object in the scene; classes (K,) str; object_points (K,) points inside each object's own
     box; visible_share (K,) share of the object's rays that reached it (NaN when none met it);
     label_object (L,) the object index behind each label line; scene_type str;
@@ -154,13 +154,15 @@ def make_labels(boxes: np.ndarray, classes: np.ndarray, object_points: np.ndarra
     return labels, np.r_[lab, dc].astype(np.int64)
 
 
-def generate_frame(seed: int, index: int, sensor: Sensor = SENSOR, furniture: bool = False) -> SynthFrame:
+def generate_frame(seed: int, index: int, sensor: Sensor = SENSOR,
+                   furniture: bool = False) -> SynthFrame:
     """Frame `index` of the data set of `seed`: a sampled street, its scan, calib and labels;
     furniture: street furniture as well (bicycle racks, bins, walls...: unlabelled clutter)."""
     rng = frame_rng(seed, index)
     # One generator, drawn from in this order (street, calib, scan): a frame's bytes depend on it.
     # The furniture has its own, so with it the frame is the same street, calib and traffic.
-    scene, boxes, classes, kind = build_scene(rng, furniture=furniture_rng(seed, index) if furniture else None)
+    scene, boxes, classes, kind = build_scene(
+        rng, furniture=furniture_rng(seed, index) if furniture else None)
     calib = make_calib(rng)
     scan = cast(scene, sensor, rng)
     k = len(boxes)

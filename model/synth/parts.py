@@ -180,6 +180,9 @@ def pedestrian_parts(l, w, h, rng) -> list:
     ]
 
 
+BAR_BACK = 0.42  # m from a bicycle's front to its handlebar (the rider's hands are there)
+
+
 def bicycle_parts(l, w) -> list:
     """A bicycle alone, `l` m long, handlebar at most `w` wide: two porous wheels, the frame and
     the handlebar (a Cyclist's without its rider; parked, it is clutter)."""
@@ -188,14 +191,14 @@ def bicycle_parts(l, w) -> list:
         ("box", (l / 2 - wr, 0, wr), (2 * wr, 0.04, 2 * wr), 0.06, 0.5, 0.0),
         ("box", (-l / 2 + wr, 0, wr), (2 * wr, 0.04, 2 * wr), 0.06, 0.5, 0.0),
         ("box", (0, 0, 0.55), (l - 2 * wr, 0.05, 0.1), 0.3, 0.0, 0.0),
-        ("box", (l / 2 - 0.42, 0, 0.98), (0.05, min(0.5, w - 0.04), 0.04), 0.3, 0.0, 0.0),
+        ("box", (l / 2 - BAR_BACK, 0, 0.98), (0.05, min(0.5, w - 0.04), 0.04), 0.3, 0.0, 0.0),
     ]
 
 
 def cyclist_parts(l, w, h, rng) -> list:
     """A bicycle (two wheels, frame, handlebar) and a rider leaning forward."""
     cloth = float(rng.uniform(0.08, 0.5))
-    bar_x = l / 2 - 0.42
+    bar_x = l / 2 - BAR_BACK
     return bicycle_parts(l, w) + [
         ("cyl", -0.05, 0.12, 0.3, 0.88, 0.07, cloth),
         ("cyl", 0.05, -0.12, 0.3, 0.88, 0.07, cloth),

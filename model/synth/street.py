@@ -310,9 +310,11 @@ def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.ran
                     if rng.random() < 0.6:
                         # Parked without a rider, which KITTI does not label a Cyclist.
                         bx, by = road.to_xy(hs + 0.15, u + float(rng.normal(0, 0.1)))
-                        yaw = road.psi + np.pi / 2 + float(rng.normal(0, 0.1)) + np.pi * float(rng.random() < 0.5)
-                        pl.clutter(float(bx), float(by), yaw, bicycle_parts(float(rng.uniform(1.6, 1.8)), 0.6), 0.0,
-                               obj=FURNITURE)
+                        yaw = (road.psi + np.pi / 2 + float(rng.normal(0, 0.1))
+                               + np.pi * float(rng.random() < 0.5))
+                        pl.clutter(float(bx), float(by), yaw,
+                                   bicycle_parts(float(rng.uniform(1.6, 1.8)), 0.6), 0.0,
+                                   obj=FURNITURE)
             elif what == "bollards":  # a row at the kerb
                 count, gap = int(rng.integers(3, 10)), float(rng.uniform(1.2, 2.5))
                 u = side * (road.half + 0.3)
@@ -328,15 +330,16 @@ def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.ran
                 if not fits(s, u, 2 * r, 2 * r):
                     continue
                 cylinder(x, y, zg(x, y) - 0.05, zg(x, y) + float(rng.uniform(0.8, 1.15)), r,
-                            albedo=float(rng.uniform(0.1, 0.5)))
+                         albedo=float(rng.uniform(0.1, 0.5)))
             elif what == "cabinet":  # a utility cabinet, a pedestrian's height
                 l, w, h = float(rng.uniform(0.5, 1.3)), float(rng.uniform(0.3, 0.6)), float(rng.uniform(1.0, 1.7))
                 if not fits(s, u, l, w):
                     continue
                 box((x, y, zg(x, y) + h / 2 - 0.05), (l, w, h + 0.1), yaw=road.psi,
-                       albedo=float(rng.uniform(0.2, 0.6)))
+                    albedo=float(rng.uniform(0.2, 0.6)))
             elif what == "wall":  # a low wall or a wall's end, along or across the sidewalk's back
-                length, hgt, thick = float(rng.uniform(1.5, 6.0)), float(rng.uniform(0.5, 1.4)), float(rng.uniform(0.2, 0.45))
+                length, hgt = float(rng.uniform(1.5, 6.0)), float(rng.uniform(0.5, 1.4))
+                thick = float(rng.uniform(0.2, 0.45))
                 across = bool(rng.random() < 0.5)
                 u = side * (road.half + road.sidewalk + (length / 2 if across else thick))
                 dims = (thick, length) if across else (length, thick)
@@ -344,13 +347,13 @@ def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.ran
                     continue
                 x, y = road.to_xy(s, u)
                 box((x, y, zg(x, y) + hgt / 2 - 0.1), (*dims, hgt + 0.2), yaw=road.psi,
-                       albedo=float(rng.uniform(0.25, 0.55)))
+                    albedo=float(rng.uniform(0.25, 0.55)))
             else:  # an advertising column: a pedestrian's height, twice its girth
                 r = float(rng.uniform(0.45, 0.7))
                 if not fits(s, u, 2 * r, 2 * r):
                     continue
                 cylinder(x, y, zg(x, y) - 0.05, zg(x, y) + float(rng.uniform(2.4, 3.0)), r,
-                            albedo=float(rng.uniform(0.3, 0.7)))
+                         albedo=float(rng.uniform(0.3, 0.7)))
     # Skips and containers in the parking strips: a car's footprint without a car's shape.
     for u in road.parking:
         for _ in range(int(rng.integers(0, 3))):
@@ -360,7 +363,7 @@ def _furniture(sb: SceneBuilder, pl: Placer, road: _Road, kind: str, rng: np.ran
                 continue
             x, y = road.to_xy(s, u)
             box((x, y, zg(x, y) + h / 2 - 0.05), (l, w, h + 0.1), yaw=road.psi,
-                   albedo=float(rng.uniform(0.1, 0.5)))
+                albedo=float(rng.uniform(0.1, 0.5)))
 
 
 # ---- traffic ---------------------------------------------------------------------------------
