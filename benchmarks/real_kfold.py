@@ -88,6 +88,9 @@ RECIPES["furniture"] = {**RECIPES["stride4"], "synthetic": "runs/synth300_furnit
 # The stride-4 row trained 4x as long (48 epochs of 38 steps: 1,824 steps): the model card
 # finds it underfit at 456 (its Car 3D on its own training frames is below the 3-fold's).
 RECIPES["stride4_long"] = {**RECIPES["stride4"], "epochs": 48}
+# Twice as long (24 epochs of 38 steps: 912 steps), the run that fits one session with its
+# three folds side by side (about two hours here): which way the budget points.
+RECIPES["stride4_2x"] = {**RECIPES["stride4"], "epochs": 24}
 SHOWN = [("Car", "bbox"), ("Car", "bev"), ("Car", "3d"), ("Car", "aos"),
          ("Pedestrian", "bev"), ("Pedestrian", "3d"), ("Cyclist", "bev"), ("Cyclist", "3d")]
 
