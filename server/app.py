@@ -33,6 +33,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from yolo3d.server import inference_protocol, routes
+from yolo3d.server.allocator import retain_freed_memory
 from yolo3d.server.bundle import BundleError
 from yolo3d.server.metrics import Metrics
 from yolo3d.server.pipeline import Pipeline
@@ -69,7 +70,10 @@ def endpoint_label(path: str) -> str:
 
 
 def load_pipeline(settings: Settings) -> Pipeline:
-    """The bundle of the settings on its runtime, warmed up. BundleError / ValueError if not."""
+    """The bundle of the settings on its runtime, warmed up. BundleError / ValueError if not.
+    Every process that serves loads its pipeline here, so this is also where its allocator is
+    told to keep what a request frees (server/allocator.py)."""
+    retain_freed_memory()
     pipeline = Pipeline(settings.model, provider=settings.provider,
                         precision=settings.precision, threads=settings.threads)
     pipeline.warmup(settings.warmup_rounds)
