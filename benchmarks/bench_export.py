@@ -52,7 +52,7 @@ def bench_preset(preset: str, runs: int) -> dict[str, float]:
     torch.manual_seed(0)
     model = Yolo3D(cfg).eval()
     folder = Path(tempfile.mkdtemp())
-    vfe_path, net_path = export_graphs(model, folder)
+    vfe_path, net_path, _ = export_graphs(model, folder)
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     vfe = ort.InferenceSession(str(vfe_path), so, providers=["CPUExecutionProvider"])
@@ -87,7 +87,7 @@ def bench_grid(preset: str, runs: int) -> dict[str, float]:
     torch.manual_seed(0)
     model = Yolo3D(cfg).eval()
     folder = Path(tempfile.mkdtemp())
-    vfe_path, net_path = export_graphs(model, folder)
+    vfe_path, net_path, _ = export_graphs(model, folder)
     w, h, d = cfg.grid_size
     buffer = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():

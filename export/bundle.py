@@ -5,6 +5,8 @@
                             training summary (server/bundle.py reads and verifies it)
         vfe.onnx            fp32   points (P, 7), voxel_of (P,), num_points (N,) -> features (N, C)
         3dnet.onnx          fp32   features (N, C), coords (N, 3) -> head (1, A*(8+K+D), H', W')
+        3dnet.openvino.onnx fp32   the same function, its sparse front in the form OpenVINO
+                            runs faster (listed as the fp32 variant's "3dnet_openvino")
         vfe.fp16.onnx       fp16 weights and arithmetic, float32 inputs and outputs (for CUDA)
         3dnet.fp16.onnx
         3dnet.int8.onnx     static QDQ int8, calibrated on synthetic frames (the int8 variant
@@ -25,7 +27,7 @@ import onnx
 
 from yolo3d.export.onnx_export import OPSET, export_graphs
 from yolo3d.model.config import Config
-from yolo3d.model.manifest import BUNDLE_FORMAT, MANIFEST, sha256
+from yolo3d.model.manifest import BUNDLE_FORMAT, MANIFEST, RUNTIME_GRAPHS, sha256
 
 PRECISIONS = ("fp32", "fp16", "int8")
 # Frames of the calibration set for int8: enough to see every kind of scene the generator makes.
@@ -183,8 +185,8 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
     say = print if progress else (lambda *a, **k: None)
 
     say(f"[1/{len(steps)}] exporting the fp32 graphs")
-    vfe, net = export_graphs(model, out)
-    files = {"fp32": {"vfe": vfe, "3dnet": net}}
+    vfe, net, net_openvino = export_graphs(model, out)
+    files = {"fp32": {"vfe": vfe, "3dnet": net, "3dnet_openvino": net_openvino}}
     for i, precision in enumerate(steps[1:], start=2):
         say(f"[{i}/{len(steps)}] {precision}")
         if precision == "fp16":
@@ -200,7 +202,7 @@ def export_bundle(checkpoint: Path, out: Path, name: str | None = None,
         for graph, path in graphs.items():
             written.setdefault(path, (graph, precision))
     for path, (graph, precision) in written.items():
-        _set_metadata(path, config, graph, precision)
+        _set_metadata(path, config, RUNTIME_GRAPHS.get(graph, graph), precision)
         onnx.checker.check_model(str(path), full_check=True)
 
     w, h, _ = config.grid_size

@@ -3,6 +3,7 @@
     vfe.onnx    points (P, 7) float32, voxel_of (P,) int64, num_points (N,) int32
                 ->  features (N, C) float32
     3dnet.onnx  features (N, C) float32, coords (N, 3) int32 (z, y, x) -> head (1, A*(8+K+D), H', W')
+    3dnet.openvino.onnx   the same function, for the OpenVINO runtime (its sparse front below)
 
 N is a dynamic axis. The scatter into the bird's-eye view happens inside 3dnet.onnx, and in a
 form that never builds the dense C*D x H x W grid at all: the first convolution is computed
@@ -134,19 +135,36 @@ def export_vfe(model: Yolo3D, path: Path) -> None:
     onnx.save(m, str(path))
 
 
-def _sparse_first_conv(net: onnx.ModelProto, config: Config) -> onnx.ModelProto:
+FRONTS = ("gather", "scatter")
+
+
+def _sparse_first_conv(net: onnx.ModelProto, config: Config,
+                       front: str = "gather") -> onnx.ModelProto:
     """The exported CNN (input grid (1, C*D, H, W)) -> the same function of features (N, C) and
     coords (N, 3) int32 (z, y, x), its first convolution computed from the voxels alone.
 
     The grid is zero but where a voxel sits, so the first (k x k, stride 1, 'same') convolution
     is the sum of each voxel's contribution: its C features meet the weights of its own
-    channels c*D + z, giving a k x k x F patch around its cell. In ONNX: a one-hot over z
-    spreads the features to their C*D channels (N, C*D), one MatMul with the weights
-    rearranged to (C*D, k*k*F) gives every patch, and one ScatterElements with reduction 'add'
-    sums the patches into a zero (H + 2p, W + 2p, F) map, cropped, transposed to NCHW and
-    biased. The same numbers as the dense convolution (up to float summation order) at a
-    fraction of the cost: the C*D x H x W grid (90 MB for `fast`, 720 MB for `paper`) is never
-    built or zero-filled, and N x C*D x k*k*F multiplies replace H x W x C*D x k*k*F."""
+    channels c*D + z, giving a k x k x F patch around its cell. In ONNX: the voxels of each
+    (y, x) column are stacked into one row of C*D channels, and one MatMul with the weights
+    rearranged to (C*D, k*k*F) gives every column's patch. The same numbers as the dense
+    convolution (up to float summation order) at a fraction of the cost: the C*D x H x W grid
+    (90 MB for `fast`, 720 MB for `paper`) is never built or zero-filled, and M x C*D x k*k*F
+    multiplies replace H x W x C*D x k*k*F. The patches then meet in the output in one of two
+    ways, the same function with different costs on different runtimes:
+
+    - front "gather" (3dnet.onnx): every output cell that a column reaches (the columns'
+      occupancy dilated by the kernel: NonZero of a MaxPool) gathers its k*k taps' patch rows
+      from a map of which column sits on each cell, sums them, and one scatter writes the
+      sums into the bias-filled (H, W, F) map. onnxruntime's CPU EP runs it ~6 ms faster for
+      `fast` than the other (docs/performance.md): its ScatterND copies its whole input, and
+      this front scatters into the big map once, not k*k times.
+    - front "scatter" (3dnet.openvino.onnx): one scatter per tap into a zero (H + 2p, W + 2p,
+      F) map (within a tap distinct columns reach distinct places: read, add, write), cropped.
+      OpenVINO runs this one ~3 ms faster than the gathers, whose NonZero makes its shapes
+      data-dependent."""
+    if front not in FRONTS:
+        raise ValueError(f"front must be one of {FRONTS}, got {front!r}")
     g = net.graph
     first = [n for n in g.node if "grid" in n.input]
     if len(first) != 1 or first[0].op_type != "Conv":
@@ -165,8 +183,7 @@ def _sparse_first_conv(net: onnx.ModelProto, config: Config) -> onnx.ModelProto:
     w, h, d = config.grid_size
     c = config.fln_out
     assert cd == c * d
-    # A voxel at (y, x) reaches output (y - ky + p, x - kx + p) through tap (ky, kx); in the
-    # map padded by p that is (y - ky + 2p, x - kx + 2p), always inside it.
+    # A voxel at (y, x) reaches output (y - ky + p, x - kx + p) through tap (ky, kx).
     taps = [(ky, kx) for ky in range(k) for kx in range(k)]
     # rows: BEV channel c*D + z (the grid's layout) reordered to z*C + c (the stack's)
     wmat = np.stack([weight[:, :, ky, kx].T for ky, kx in taps], axis=1).reshape(c, d, k * k * f)
@@ -197,67 +214,172 @@ def _sparse_first_conv(net: onnx.ModelProto, config: Config) -> onnx.ModelProto:
         helper.make_node("CumSum", ["is_rep_i", "zero_i"], ["rank1"]),
         helper.make_node("Sub", ["rank1", "one_s"], ["rank"]),
         helper.make_node("Gather", ["rank", "rep"], ["column_of"], axis=0),  # (N,) in 0..M-1
-        helper.make_node("Concat", ["y2", "x2"], ["yx"], axis=1),  # (N, 2)
-        helper.make_node("Compress", ["yx", "is_rep"], ["col_yx"], axis=0),  # (M, 2)
-        helper.make_node("Shape", ["col_yx"], ["m2"]),
-        helper.make_node("Slice", ["m2", "zero_1", "one_1"], ["m"]),  # (1,): M columns
-        helper.make_node("Concat", ["m", "d_c"], ["stack_shape"], axis=0),
-        helper.make_node("ConstantOfShape", ["stack_shape"], ["stack0"],
-                         value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
-        # a voxel's C features go to (its column, its height): no two voxels share a place,
-        # so no reduction is needed, and each update is a whole C-vector
-        helper.make_node("Unsqueeze", ["column_of", "axis1"], ["row2"]),  # (N, 1)
-        helper.make_node("Concat", ["row2", "z2"], ["where"], axis=1),  # (N, 2)
-        helper.make_node("ScatterND", ["stack0", "where", "features"], ["stack3"]),  # (M, D, C)
-        helper.make_node("Reshape", ["stack3", "m_by_dc"], ["stack"]),  # (M, D*C): z*C + c
-        helper.make_node("MatMul", ["stack", "w_taps"], ["patches2d"]),  # (M, k*k*F)
-        helper.make_node("Reshape", ["patches2d", "m_by_kk_by_f"], ["patches"]),  # (M, k*k, F)
-        helper.make_node("ConstantOfShape", ["padded_shape"], ["summed_0"],
-                         value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
     ]
-    for t, (ky, kx) in enumerate(taps):
-        # One scatter per tap: within a tap, distinct columns reach distinct places, so
-        # "add into" is a plain read (GatherND), add and write (ScatterND without reduction),
-        # which every runtime implements (OpenVINO has no ScatterND 'add').
+    if front == "gather":
         nodes += [
-            helper.make_node("Add", ["col_yx", f"tap_{t}"], [f"where_{t}"]),  # (M, 2)
-            helper.make_node("Gather", ["patches", f"t_{t}"], [f"patch_{t}"], axis=1),  # (M, F)
-            helper.make_node("GatherND", [f"summed_{t}", f"where_{t}"], [f"before_{t}"]),
-            helper.make_node("Add", [f"before_{t}", f"patch_{t}"], [f"after_{t}"]),
-            helper.make_node("ScatterND", [f"summed_{t}", f"where_{t}", f"after_{t}"],
-                             [f"summed_{t + 1}"]),
+            # Each column's cell, flat in the grid (y * W + x) and in the grid padded by p on every
+            # side ((y + p) * (W + 2p) + x + p), in rank order (Compress keeps the voxels' order).
+            helper.make_node("Compress", ["col", "is_rep"], ["col_cell"], axis=0),  # (M,)
+            helper.make_node("Add", ["y2", "p_s"], ["y_pad"]),
+            helper.make_node("Mul", ["y_pad", "padded_width"], ["row_pad"]),
+            helper.make_node("Add", ["row_pad", "x2"], ["cell_pad2"]),
+            helper.make_node("Add", ["cell_pad2", "p_s"], ["cell_pad1"]),
+            helper.make_node("Reshape", ["cell_pad1", "flat"], ["cell_pad"]),  # (N,)
+            helper.make_node("Compress", ["cell_pad", "is_rep"], ["col_cell_pad"], axis=0),  # (M,)
+            helper.make_node("Shape", ["col_cell"], ["m"]),  # (1,): M columns
+            helper.make_node("Squeeze", ["m"], ["m_s"]),
+            helper.make_node("Add", ["m", "one_1"], ["m_plus"]),
+            # The stack has a row M more than the columns, all zero: where a cell has no column,
+            # its tap reads that row (patches of zeros, adding exactly nothing).
+            helper.make_node("Concat", ["m_plus", "d_c"], ["stack_shape"], axis=0),
+            helper.make_node("ConstantOfShape", ["stack_shape"], ["stack0"],
+                             value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
+            # a voxel's C features go to (its column, its height): no two voxels share a place,
+            # so no reduction is needed, and each update is a whole C-vector
+            helper.make_node("Unsqueeze", ["column_of", "axis1"], ["row2"]),  # (N, 1)
+            helper.make_node("Concat", ["row2", "z2"], ["where"], axis=1),  # (N, 2)
+            helper.make_node("ScatterND", ["stack0", "where", "features"], ["stack3"]),  # (M+1, D, C)
+            helper.make_node("Reshape", ["stack3", "m_by_dc"], ["stack"]),  # (M+1, D*C): z*C + c
+            helper.make_node("MatMul", ["stack", "w_taps"], ["patches2d"]),  # (M+1, k*k*F)
+            # row j * k*k + t: column j's patch through tap t
+            helper.make_node("Reshape", ["patches2d", "rows_by_f"], ["patch_rows"]),  # ((M+1)k*k, F)
+            # Which column sits on each cell of the padded grid (M: none).
+            helper.make_node("Expand", ["m_s", "padded_cells"], ["column_map0"]),
+            helper.make_node("Range", ["zero_i", "m_s", "one_s"], ["column_ids"]),  # (M,)
+            helper.make_node("Unsqueeze", ["col_cell_pad", "axis1"], ["col_cell_pad2"]),
+            helper.make_node("ScatterND", ["column_map0", "col_cell_pad2", "column_ids"],
+                             ["column_map"]),  # ((H + 2p) * (W + 2p),)
+            # The output cells a column reaches: its occupancy dilated by the kernel, in order.
+            helper.make_node("ConstantOfShape", ["m"], ["ones_m"],
+                             value=helper.make_tensor("one", TensorProto.FLOAT, [1], [1.0])),
+            helper.make_node("Unsqueeze", ["col_cell", "axis1"], ["col_cell2"]),
+            helper.make_node("ConstantOfShape", ["cells"], ["occupied0"],
+                             value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
+            helper.make_node("ScatterND", ["occupied0", "col_cell2", "ones_m"], ["occupied1"]),
+            helper.make_node("Reshape", ["occupied1", "grid_nchw"], ["occupied"]),  # (1, 1, H, W)
+            helper.make_node("MaxPool", ["occupied"], ["reached"], kernel_shape=[k, k],
+                             pads=[p] * 4, strides=[1, 1]),
+            helper.make_node("Reshape", ["reached", "flat"], ["reached1"]),
+            helper.make_node("NonZero", ["reached1"], ["out_cell2"]),  # (1, K): y * W + x
+            helper.make_node("Reshape", ["out_cell2", "flat"], ["out_cell"]),  # (K,)
+            # the output cell (y, x) in the padded grid's numbering, less p on both axes
+            helper.make_node("Div", ["out_cell", "width_s"], ["out_y"]),
+            helper.make_node("Mul", ["out_y", "two_p"], ["out_shift"]),
+            helper.make_node("Add", ["out_cell", "out_shift"], ["out_base"]),  # (K,)
+            # bias first: every cell holds it, and a reached one bias + its taps' sum
+            helper.make_node("Expand", ["first_bias_row", "cells_by_f"], ["conv_map0"]),  # (H*W, F)
         ]
-    nodes += [
-        helper.make_node("Slice", [f"summed_{len(taps)}", "crop_start", "crop_end", "crop_axes"],
-                         ["cropped"]),
-        helper.make_node("Transpose", ["cropped"], ["chw"], perm=[2, 0, 1]),  # (F, H, W)
-        helper.make_node("Unsqueeze", ["chw", "axis0"], ["nchw"]),
-        helper.make_node("Add", ["nchw", "first_bias"], [out]),
-    ]
-    new_inits = [
-        helper.make_tensor("width", TensorProto.INT64, [1, 1], [w]),
-        helper.make_tensor("zero_i", TensorProto.INT64, [], [0]),
-        helper.make_tensor("one_s", TensorProto.INT64, [], [1]),
-        helper.make_tensor("zero_1", TensorProto.INT64, [1], [0]),
-        helper.make_tensor("one_1", TensorProto.INT64, [1], [1]),
-        helper.make_tensor("cells", TensorProto.INT64, [1], [h * w]),
-        helper.make_tensor("flat", TensorProto.INT64, [1], [-1]),
-        helper.make_tensor("d_c", TensorProto.INT64, [2], [d, c]),
-        helper.make_tensor("m_by_dc", TensorProto.INT64, [2], [-1, cd]),
-        helper.make_tensor("axis0", TensorProto.INT64, [1], [0]),
-        helper.make_tensor("axis1", TensorProto.INT64, [1], [1]),
-        onnx.numpy_helper.from_array(wmat.astype(np.float32), "w_taps"),
-        helper.make_tensor("m_by_kk_by_f", TensorProto.INT64, [3], [-1, k * k, f]),
-        helper.make_tensor("padded_shape", TensorProto.INT64, [3], [h + 2 * p, w + 2 * p, f]),
-        helper.make_tensor("crop_start", TensorProto.INT64, [2], [p, p]),
-        helper.make_tensor("crop_end", TensorProto.INT64, [2], [p + h, p + w]),
-        helper.make_tensor("crop_axes", TensorProto.INT64, [2], [0, 1]),
-        onnx.numpy_helper.from_array(bias.reshape(1, f, 1, 1), "first_bias"),
-    ]
-    for t, (ky, kx) in enumerate(taps):
-        new_inits += [onnx.numpy_helper.from_array(np.array([[2 * p - ky, 2 * p - kx]], np.int64),
-                                                   f"tap_{t}"),
-                      helper.make_tensor(f"t_{t}", TensorProto.INT64, [], [t])]
+        # Through tap (ky, kx) the output cell (y, x) reads the column on (y + ky - p, x + kx - p),
+        # which is padded cell out_base + ky * (W + 2p) + kx. The taps are summed in this order
+        # for every cell: the values are the dense convolution's up to float summation order.
+        for t, (ky, kx) in enumerate(taps):
+            nodes += [
+                helper.make_node("Add", ["out_base", f"tap_{t}"], [f"reads_{t}"]),
+                helper.make_node("Gather", ["column_map", f"reads_{t}"], [f"column_{t}"], axis=0),
+                helper.make_node("Mul", [f"column_{t}", "kk_s"], [f"column_row_{t}"]),
+                helper.make_node("Add", [f"column_row_{t}", f"t_{t}"], [f"row_{t}"]),
+                helper.make_node("Gather", ["patch_rows", f"row_{t}"], [f"part_{t}"], axis=0),  # (K, F)
+            ]
+        nodes += [
+            helper.make_node("Sum", [f"part_{t}" for t in range(len(taps))], ["summed"]),  # (K, F)
+            helper.make_node("Add", ["summed", "first_bias_row"], ["biased"]),
+            helper.make_node("Unsqueeze", ["out_cell", "axis1"], ["out_cell_2"]),
+            helper.make_node("ScatterND", ["conv_map0", "out_cell_2", "biased"], ["conv_map"]),
+            helper.make_node("Reshape", ["conv_map", "hwf"], ["conv_hwf"]),
+            helper.make_node("Transpose", ["conv_hwf"], ["chw"], perm=[2, 0, 1]),  # (F, H, W)
+            helper.make_node("Unsqueeze", ["chw", "axis0"], [out]),
+        ]
+        new_inits = [
+            helper.make_tensor("width", TensorProto.INT64, [1, 1], [w]),
+            helper.make_tensor("width_s", TensorProto.INT64, [], [w]),
+            helper.make_tensor("padded_width", TensorProto.INT64, [1, 1], [w + 2 * p]),
+            helper.make_tensor("p_s", TensorProto.INT64, [], [p]),
+            helper.make_tensor("two_p", TensorProto.INT64, [], [2 * p]),
+            helper.make_tensor("kk_s", TensorProto.INT64, [], [k * k]),
+            helper.make_tensor("zero_i", TensorProto.INT64, [], [0]),
+            helper.make_tensor("one_s", TensorProto.INT64, [], [1]),
+            helper.make_tensor("zero_1", TensorProto.INT64, [1], [0]),
+            helper.make_tensor("one_1", TensorProto.INT64, [1], [1]),
+            helper.make_tensor("cells", TensorProto.INT64, [1], [h * w]),
+            helper.make_tensor("padded_cells", TensorProto.INT64, [1], [(h + 2 * p) * (w + 2 * p)]),
+            helper.make_tensor("flat", TensorProto.INT64, [1], [-1]),
+            helper.make_tensor("d_c", TensorProto.INT64, [2], [d, c]),
+            helper.make_tensor("m_by_dc", TensorProto.INT64, [2], [-1, cd]),
+            helper.make_tensor("rows_by_f", TensorProto.INT64, [2], [-1, f]),
+            helper.make_tensor("grid_nchw", TensorProto.INT64, [4], [1, 1, h, w]),
+            helper.make_tensor("cells_by_f", TensorProto.INT64, [2], [h * w, f]),
+            helper.make_tensor("hwf", TensorProto.INT64, [3], [h, w, f]),
+            helper.make_tensor("axis0", TensorProto.INT64, [1], [0]),
+            helper.make_tensor("axis1", TensorProto.INT64, [1], [1]),
+            onnx.numpy_helper.from_array(wmat.astype(np.float32), "w_taps"),
+            onnx.numpy_helper.from_array(bias.reshape(1, f), "first_bias_row"),
+        ]
+        for t, (ky, kx) in enumerate(taps):
+            new_inits += [helper.make_tensor(f"tap_{t}", TensorProto.INT64, [], [ky * (w + 2 * p) + kx]),
+                          helper.make_tensor(f"t_{t}", TensorProto.INT64, [], [t])]
+    else:
+        nodes += [
+            helper.make_node("Concat", ["y2", "x2"], ["yx"], axis=1),  # (N, 2)
+            helper.make_node("Compress", ["yx", "is_rep"], ["col_yx"], axis=0),  # (M, 2)
+            helper.make_node("Shape", ["col_yx"], ["m2"]),
+            helper.make_node("Slice", ["m2", "zero_1", "one_1"], ["m"]),  # (1,): M columns
+            helper.make_node("Concat", ["m", "d_c"], ["stack_shape"], axis=0),
+            helper.make_node("ConstantOfShape", ["stack_shape"], ["stack0"],
+                             value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
+            # a voxel's C features go to (its column, its height): no two voxels share a place,
+            # so no reduction is needed, and each update is a whole C-vector
+            helper.make_node("Unsqueeze", ["column_of", "axis1"], ["row2"]),  # (N, 1)
+            helper.make_node("Concat", ["row2", "z2"], ["where"], axis=1),  # (N, 2)
+            helper.make_node("ScatterND", ["stack0", "where", "features"], ["stack3"]),  # (M, D, C)
+            helper.make_node("Reshape", ["stack3", "m_by_dc"], ["stack"]),  # (M, D*C): z*C + c
+            helper.make_node("MatMul", ["stack", "w_taps"], ["patches2d"]),  # (M, k*k*F)
+            helper.make_node("Reshape", ["patches2d", "m_by_kk_by_f"], ["patches"]),  # (M, k*k, F)
+            helper.make_node("ConstantOfShape", ["padded_shape"], ["summed_0"],
+                             value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0])),
+        ]
+        for t, (ky, kx) in enumerate(taps):
+            # One scatter per tap: within a tap, distinct columns reach distinct places, so
+            # "add into" is a plain read (GatherND), add and write (ScatterND without reduction),
+            # which every runtime implements (OpenVINO has no ScatterND 'add').
+            nodes += [
+                helper.make_node("Add", ["col_yx", f"tap_{t}"], [f"where_{t}"]),  # (M, 2)
+                helper.make_node("Gather", ["patches", f"t_{t}"], [f"patch_{t}"], axis=1),  # (M, F)
+                helper.make_node("GatherND", [f"summed_{t}", f"where_{t}"], [f"before_{t}"]),
+                helper.make_node("Add", [f"before_{t}", f"patch_{t}"], [f"after_{t}"]),
+                helper.make_node("ScatterND", [f"summed_{t}", f"where_{t}", f"after_{t}"],
+                                 [f"summed_{t + 1}"]),
+            ]
+        nodes += [
+            helper.make_node("Slice", [f"summed_{len(taps)}", "crop_start", "crop_end", "crop_axes"],
+                             ["cropped"]),
+            helper.make_node("Transpose", ["cropped"], ["chw"], perm=[2, 0, 1]),  # (F, H, W)
+            helper.make_node("Unsqueeze", ["chw", "axis0"], ["nchw"]),
+            helper.make_node("Add", ["nchw", "first_bias"], [out]),
+        ]
+        new_inits = [
+            helper.make_tensor("width", TensorProto.INT64, [1, 1], [w]),
+            helper.make_tensor("zero_i", TensorProto.INT64, [], [0]),
+            helper.make_tensor("one_s", TensorProto.INT64, [], [1]),
+            helper.make_tensor("zero_1", TensorProto.INT64, [1], [0]),
+            helper.make_tensor("one_1", TensorProto.INT64, [1], [1]),
+            helper.make_tensor("cells", TensorProto.INT64, [1], [h * w]),
+            helper.make_tensor("flat", TensorProto.INT64, [1], [-1]),
+            helper.make_tensor("d_c", TensorProto.INT64, [2], [d, c]),
+            helper.make_tensor("m_by_dc", TensorProto.INT64, [2], [-1, cd]),
+            helper.make_tensor("axis0", TensorProto.INT64, [1], [0]),
+            helper.make_tensor("axis1", TensorProto.INT64, [1], [1]),
+            onnx.numpy_helper.from_array(wmat.astype(np.float32), "w_taps"),
+            helper.make_tensor("m_by_kk_by_f", TensorProto.INT64, [3], [-1, k * k, f]),
+            helper.make_tensor("padded_shape", TensorProto.INT64, [3], [h + 2 * p, w + 2 * p, f]),
+            helper.make_tensor("crop_start", TensorProto.INT64, [2], [p, p]),
+            helper.make_tensor("crop_end", TensorProto.INT64, [2], [p + h, p + w]),
+            helper.make_tensor("crop_axes", TensorProto.INT64, [2], [0, 1]),
+            onnx.numpy_helper.from_array(bias.reshape(1, f, 1, 1), "first_bias"),
+        ]
+        for t, (ky, kx) in enumerate(taps):
+            new_inits += [onnx.numpy_helper.from_array(np.array([[2 * p - ky, 2 * p - kx]], np.int64),
+                                                       f"tap_{t}"),
+                          helper.make_tensor(f"t_{t}", TensorProto.INT64, [], [t])]
     for i, node in enumerate(nodes):  # named, so that profiles show what the front costs
         node.name = f"sparse_front/{i:02d}_{node.op_type}"
     body = [n for n in g.node if n is not conv]
@@ -273,8 +395,9 @@ def _sparse_first_conv(net: onnx.ModelProto, config: Config) -> onnx.ModelProto:
     return model
 
 
-def export_3dnet(model: Yolo3D, path: Path) -> None:
-    """3DNet as 3dnet.onnx, taking the voxels' features and coords (see _sparse_first_conv)."""
+def export_3dnet(model: Yolo3D, path: Path, front: str = "gather") -> None:
+    """3DNet as one ONNX graph taking the voxels' features and coords, with the sparse front
+    `front` (see _sparse_first_conv)."""
     import io
 
     cfg = model.config
@@ -283,28 +406,31 @@ def export_3dnet(model: Yolo3D, path: Path) -> None:
     grid = torch.zeros(1, cfg.bev_channels, h, w)
     torch.onnx.export(model.net.eval(), (grid,), buffer, opset_version=OPSET,
                       input_names=["grid"], output_names=["head"], dynamo=False)
-    onnx.save(_sparse_first_conv(onnx.load_from_string(buffer.getvalue()), cfg), str(path))
+    onnx.save(_sparse_first_conv(onnx.load_from_string(buffer.getvalue()), cfg, front), str(path))
 
 
 class ExportedGraphs(NamedTuple):
     """The files export_graphs wrote."""
 
     vfe: Path
-    net: Path
+    net: Path  # 3dnet.onnx, the gather front: every runtime but OpenVINO runs it
+    net_openvino: Path  # 3dnet.openvino.onnx, the same function with the scatter front
 
 
 def export_graphs(model: Yolo3D, out_dir: Path) -> ExportedGraphs:
-    """Write vfe.onnx and 3dnet.onnx into out_dir, check them fully."""
+    """Write vfe.onnx, 3dnet.onnx and 3dnet.openvino.onnx into out_dir, check them fully."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = model.eval()
-    files = ExportedGraphs(out_dir / "vfe.onnx", out_dir / "3dnet.onnx")
+    files = ExportedGraphs(out_dir / "vfe.onnx", out_dir / "3dnet.onnx",
+                           out_dir / "3dnet.openvino.onnx")
     with torch.no_grad(), warnings.catch_warnings():
         # The TorchScript exporter is deprecated since torch 2.9 but is the one that exports
         # these graphs with a dynamic N; its notice would bury the command's own output.
         warnings.filterwarnings("ignore", category=DeprecationWarning)
         export_vfe(model, files.vfe)
-        export_3dnet(model, files.net)
+        export_3dnet(model, files.net, "gather")
+        export_3dnet(model, files.net_openvino, "scatter")
     for p in files:
         onnx.checker.check_model(str(p), full_check=True)
     return files

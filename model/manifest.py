@@ -10,6 +10,11 @@ from pathlib import Path
 BUNDLE_FORMAT = "yolo3d-bundle-2"
 MANIFEST = "model.json"
 GRAPHS = ("vfe", "3dnet")
+# A variant may also hold a graph's form for one runtime: key -> the graph it stands for. The
+# OpenVINO runtime runs "3dnet_openvino" where a bundle has one (the same function, its sparse
+# front in scatters, which OpenVINO runs faster and onnxruntime's CPU EP slower than the
+# gathers of 3dnet.onnx: export/onnx_export.py), else "3dnet".
+RUNTIME_GRAPHS = {"3dnet_openvino": "3dnet"}
 
 
 def sha256(path: Path) -> str:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from yolo3d.model.config import Config
-from yolo3d.model.manifest import BUNDLE_FORMAT, GRAPHS, MANIFEST, sha256
+from yolo3d.model.manifest import BUNDLE_FORMAT, GRAPHS, MANIFEST, RUNTIME_GRAPHS, sha256
 
 __all__ = ["BUNDLE_FORMAT", "DEFAULT_BUNDLE", "MANIFEST", "Bundle", "BundleError", "load_bundle",
            "sha256"]
@@ -52,8 +52,12 @@ class Bundle:
     def precisions(self) -> tuple[str, ...]:
         return tuple(self.manifest["graphs"])
 
+    def has_graph(self, precision: str, graph: str) -> bool:
+        return graph in self.manifest["graphs"].get(precision, {})
+
     def graph(self, precision: str, graph: str) -> Path:
-        """Path of `graph` ("vfe" or "3dnet") in the `precision` variant."""
+        """Path of `graph` ("vfe", "3dnet", or a RUNTIME_GRAPHS key) in the `precision`
+        variant."""
         try:
             return self.path / self.manifest["graphs"][precision][graph]["file"]
         except KeyError:
@@ -91,6 +95,9 @@ def load_bundle(path: Path | str | None = None) -> Bundle:
         for graph in GRAPHS:
             listed = entry.get(graph) if isinstance(entry, dict) else None
             _check_graph_file(path, manifest_path, precision, graph, listed)
+        for graph in RUNTIME_GRAPHS:
+            if graph in entry:
+                _check_graph_file(path, manifest_path, precision, graph, entry[graph])
     return Bundle(path, manifest, config, hashlib.sha256(raw).hexdigest())
 
 

@@ -240,6 +240,10 @@ class Pipeline:
               vfe_parts: int | None) -> None:
         graph_precision = "fp32" if precision == "bf16" else precision
         files = {g: self.bundle.graph(graph_precision, g) for g in ("vfe", "3dnet")}
+        # 3dnet's sparse front in the form OpenVINO runs faster, where the bundle has it
+        # (export/onnx_export.py: _sparse_first_conv); a bundle of before has one form only.
+        if provider == "openvino" and self.bundle.has_graph(graph_precision, "3dnet_openvino"):
+            files["3dnet"] = self.bundle.graph(graph_precision, "3dnet_openvino")
         # OpenVINO's ONNX reader refuses the VFE's ScatterND 'max', and that graph is a few
         # small scatters and gathers, which onnxruntime's own CPU kernels run about twice as
         # fast as OpenVINO runs the same function in ops it reads (docs/performance.md): on

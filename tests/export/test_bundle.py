@@ -64,13 +64,14 @@ def test_manifest_describes_the_model(bundle_dir):
 def test_every_graph_carries_the_config(bundle_dir):
     manifest = json.loads((bundle_dir / "model.json").read_text())
     files = {e["file"]: (g, p) for p, gs in manifest["graphs"].items() for g, e in gs.items()}
-    assert set(files) == {"vfe.onnx", "3dnet.onnx", "vfe.fp16.onnx", "3dnet.fp16.onnx",
-                          "3dnet.int8.onnx"}
+    assert set(files) == {"vfe.onnx", "3dnet.onnx", "3dnet.openvino.onnx", "vfe.fp16.onnx",
+                          "3dnet.fp16.onnx", "3dnet.int8.onnx"}
+    assert files["3dnet.openvino.onnx"] == ("3dnet_openvino", "fp32")
     for file, (graph, _) in files.items():
         m = onnx.load(str(bundle_dir / file))
         meta = {p.key: p.value for p in m.metadata_props}
         assert json.loads(meta["yolo3d.config"]) == manifest["config"]
-        assert meta["yolo3d.graph"] == graph
+        assert meta["yolo3d.graph"] == {"3dnet_openvino": "3dnet"}.get(graph, graph)
         onnx.checker.check_model(m, full_check=True)
         # one default-domain opset import (two would make onnxruntime's quantiser refuse it)
         assert sum(o.domain in ("", "ai.onnx") for o in m.opset_import) == 1
@@ -204,7 +205,7 @@ def test_an_export_over_an_earlier_one_removes_the_graphs_it_no_longer_lists(tmp
     (out / "NOTES.txt").write_text("the user's own")  # listed by no manifest: kept
     export_bundle(CHECKPOINT, out, precisions=("fp32",))
     left = {p.name for p in out.iterdir()}
-    assert left == {"model.json", "vfe.onnx", "3dnet.onnx", "NOTES.txt"}
+    assert left == {"model.json", "vfe.onnx", "3dnet.onnx", "3dnet.openvino.onnx", "NOTES.txt"}
     assert load_bundle(out).precisions == ("fp32",)
 
 

@@ -34,15 +34,16 @@ def exported(kitti_root, tmp_path_factory):
     for pts in clouds:  # train-mode passes move BatchNorm's statistics off their defaults
         _torch_head(model, voxelize(pts, cfg))
     model.eval()
-    vfe, net = export_graphs(model, tmp_path_factory.mktemp("bundle"))
-    sessions = [graph_session(vfe, "vfe"), graph_session(net, "3dnet")]
-    return model, cfg, clouds, (vfe, net), sessions
+    vfe, net, net_openvino = export_graphs(model, tmp_path_factory.mktemp("bundle"))
+    sessions = [graph_session(vfe, "vfe"), graph_session(net, "3dnet"),
+                graph_session(net_openvino, "3dnet")]  # OpenVINO's form, here on the CPU EP
+    return model, cfg, clouds, (vfe, net, net_openvino), sessions
 
 
-def _ort_head(sessions, v):
-    """The head through vfe.onnx and 3dnet.onnx."""
+def _ort_head(sessions, v, net=1):
+    """The head through vfe.onnx and 3dnet.onnx (net 2: 3dnet.openvino.onnx)."""
     features = sessions[0].run(None, vfe_inputs(v))[0]
-    return sessions[1].run(None, {"features": features, "coords": v.coords})[0]
+    return sessions[net].run(None, {"features": features, "coords": v.coords})[0]
 
 
 def test_graphs_are_plain_onnx(exported):
@@ -53,9 +54,13 @@ def test_graphs_are_plain_onnx(exported):
         assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) >= OPSET
         assert all(node.domain in ("", "ai.onnx") for node in m.graph.node)  # no custom ops
     # The zero grid is built at run time, not stored: the fast graph stays about 1.3 MB.
-    assert paths[1].stat().st_size < 3_000_000
-    ops = {n.op_type for n in onnx.load(str(paths[1])).graph.node}
-    assert {"ConstantOfShape", "ScatterND"} <= ops
+    assert all(p.stat().st_size < 3_000_000 for p in paths[1:])
+    ops = [[n.op_type for n in onnx.load(str(p)).graph.node] for p in paths[1:]]
+    # 3dnet.onnx: the taps gathered for the cells the columns reach, one scatter of their sums;
+    # OpenVINO's: one read-add-write scatter per tap (3 x 3 for the fast preset's first conv)
+    assert {"NonZero", "MaxPool", "Sum"} <= set(ops[0]) and "GatherND" not in ops[0]
+    assert ops[1].count("GatherND") == 9 and "NonZero" not in ops[1]
+    assert ops[0].count("ScatterND") == 4 and ops[1].count("ScatterND") == 10
 
 
 def _reductions(path) -> set[tuple[str, str]]:
@@ -66,10 +71,11 @@ def _reductions(path) -> set[tuple[str, str]]:
 
 
 def test_the_vfe_takes_its_max_in_row_wise_scatters(exported):
-    *_, (vfe, net), _ = exported
+    *_, (vfe, net, net_openvino), _ = exported
     # onnxruntime's CPU EP: row-wise ScatterND max, ~5x faster than ScatterElements' (docs)
     assert _reductions(vfe) == {("ScatterND", "max")}
-    assert all(r == "none" for op, r in _reductions(net) if op == "ScatterND")
+    for path in (net, net_openvino):  # OpenVINO reads ScatterND without a reduction only
+        assert all(r == "none" for op, r in _reductions(path) if op == "ScatterND")
     # nothing in it runs over the padded slots: its inputs are the real points
     inputs = {i.name: i for i in onnx.load(str(vfe)).graph.input}
     assert list(inputs) == ["points", "voxel_of", "num_points"]
@@ -87,17 +93,19 @@ def test_the_vfe_graph_computes_the_torch_features(exported):
         np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
 
 
-def test_head_parity_on_real_frames(exported):
+@pytest.mark.parametrize("net", [1, 2], ids=["3dnet", "3dnet_openvino"])
+def test_head_parity_on_real_frames(exported, net):
     model, cfg, clouds, _, sessions = exported
     for pts in clouds:
         v = voxelize(pts, cfg)
-        ref, out = _torch_head(model, v), _ort_head(sessions, v)
+        ref, out = _torch_head(model, v), _ort_head(sessions, v, net)
         assert out.shape == ref.shape == (1, cfg.head_channels, *cfg.output_grid)
         assert np.linalg.norm(out - ref) / np.linalg.norm(ref) <= 1e-4
 
 
+@pytest.mark.parametrize("net", [1, 2], ids=["3dnet", "3dnet_openvino"])
 @pytest.mark.parametrize("n", [0, 1, "cap"])
-def test_edge_sizes(exported, n):
+def test_edge_sizes(exported, n, net):
     model, cfg, clouds, _, sessions = exported
     v = voxelize(clouds[1], cfg)
     if n == "cap":
@@ -112,7 +120,7 @@ def test_edge_sizes(exported, n):
         v = dataclasses.replace(v, points=v.points[:p], voxel_of=v.voxel_of[:p],
                                 num_points=v.num_points[:n], coords=v.coords[:n])
     ref = _torch_head(model, v)
-    out = _ort_head(sessions, v)
+    out = _ort_head(sessions, v, net)
     assert out.shape == (1, cfg.head_channels, *cfg.output_grid) and np.isfinite(out).all()
     assert np.allclose(out, ref, rtol=1e-4, atol=1e-4)
 
@@ -128,7 +136,7 @@ def test_a_neck_exports_and_keeps_parity(kitti_root, tmp_path):
     for pts in clouds:
         _torch_head(model, voxelize(pts, cfg))
     model.eval()
-    vfe, net = export_graphs(model, tmp_path)
+    vfe, net, net_openvino = export_graphs(model, tmp_path)
     ops = {n.op_type for n in onnx.load(str(net)).graph.node}
     assert {"ConvTranspose", "Concat"} <= ops
     sessions = [graph_session(vfe, "vfe"), graph_session(net, "3dnet")]

@@ -31,6 +31,8 @@ def test_shipped_bundle_loads():
     assert b.precisions == ("fp32", "fp16")
     assert b.hash == sha256(DEFAULT_BUNDLE / MANIFEST)[:16]
     assert b.graph("fp32", "3dnet").name == "3dnet.onnx"
+    assert b.graph("fp32", "3dnet_openvino").name == "3dnet.openvino.onnx"
+    assert b.has_graph("fp32", "3dnet_openvino") and not b.has_graph("fp16", "3dnet_openvino")
     assert b.graph("fp32", "vfe").name == "vfe.onnx"
     assert b.graph("fp16", "vfe").name == "vfe.fp16.onnx"
     with pytest.raises(BundleError, match="no bf16"):
@@ -47,13 +49,23 @@ def test_shipped_bundle_is_the_export_of_the_committed_default_checkpoint():
     assert set(manifest["config"]["classes"]) == {"Car", "Pedestrian", "Cyclist"}
 
 
-def test_a_changed_byte_is_refused(copy):
-    graph = copy / "3dnet.onnx"
+@pytest.mark.parametrize("name", ["3dnet.onnx", "3dnet.openvino.onnx"])
+def test_a_changed_byte_is_refused(copy, name):
+    graph = copy / name
     data = bytearray(graph.read_bytes())
     data[len(data) // 2] ^= 0xFF
     graph.write_bytes(bytes(data))
-    with pytest.raises(BundleError, match=r"3dnet.onnx does not match its manifest"):
+    with pytest.raises(BundleError, match=rf"{name} does not match its manifest"):
         load_bundle(copy)
+
+
+def test_a_bundle_without_the_openvino_form_loads(copy):
+    # bundles exported before the OpenVINO form existed: every runtime runs 3dnet.onnx
+    manifest = _manifest(copy)
+    del manifest["graphs"]["fp32"]["3dnet_openvino"]
+    _write(copy, manifest)
+    (copy / "3dnet.openvino.onnx").unlink()
+    assert not load_bundle(copy).has_graph("fp32", "3dnet_openvino")
 
 
 @pytest.mark.parametrize("damage, message", [

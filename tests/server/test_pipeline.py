@@ -1,14 +1,18 @@
 """The in-process served pipeline: runtimes, options, edge-sized clouds (torch-free)."""
 from __future__ import annotations
 
+import json
+import shutil
+
 import numpy as np
 import pytest
 
 from tests.conftest import SAMPLE_IDS
 from yolo3d.cli import main
 from yolo3d.model import kitti
+from yolo3d.model.manifest import MANIFEST
 from yolo3d.model.results import detections_to_labels
-from yolo3d.server.bundle import load_bundle
+from yolo3d.server.bundle import DEFAULT_BUNDLE, load_bundle
 from yolo3d.server.pipeline import (Pipeline, RuntimeUnavailable, resolve_runtime, runtime_candidates,
                                     split_voxels)
 
@@ -129,13 +133,22 @@ def test_the_vfe_in_parts_gives_the_bits_of_one_run(kitti_root):
         np.testing.assert_array_equal(a.scores, b.scores)
 
 
-def test_on_openvino_the_vfe_runs_on_the_cpu_ep(monkeypatch, pipeline, cloud):
+@pytest.mark.parametrize("form", ["shipped", "without the OpenVINO form"])
+def test_on_openvino_the_vfe_runs_on_the_cpu_ep(monkeypatch, pipeline, cloud, tmp_path, form):
     # OpenVINO's reader refuses the VFE's ScatterND 'max', and onnxruntime's own kernels run
-    # that graph about twice as fast (docs/performance.md): only 3dnet goes to OpenVINO.
+    # that graph about twice as fast (docs/performance.md): only 3dnet goes to OpenVINO, in
+    # the form OpenVINO runs faster (its sparse front in scatters) where the bundle has one.
     import onnxruntime as ort
 
     from yolo3d.server import pipeline as module
 
+    bundle, net = DEFAULT_BUNDLE, "3dnet.openvino.onnx"
+    if form != "shipped":  # a bundle exported before that form existed
+        bundle, net = tmp_path / "bundle", "3dnet.onnx"
+        shutil.copytree(DEFAULT_BUNDLE, bundle)
+        manifest = json.loads((bundle / MANIFEST).read_text())
+        del manifest["graphs"]["fp32"]["3dnet_openvino"]
+        (bundle / MANIFEST).write_text(json.dumps(manifest))
     asked, real = {}, module.graph_session
 
     def recording(path, graph, provider="cpu", precision="fp32", threads=None):
@@ -144,12 +157,13 @@ def test_on_openvino_the_vfe_runs_on_the_cpu_ep(monkeypatch, pipeline, cloud):
 
     monkeypatch.setattr(ort, "get_available_providers", lambda: [OV, CPU])
     monkeypatch.setattr(module, "graph_session", recording)
-    p = Pipeline(provider="openvino", precision="bf16", threads=2)
-    assert asked == {"vfe": ("cpu", "vfe.onnx"), "3dnet": ("openvino", "3dnet.onnx")}
+    p = Pipeline(bundle, provider="openvino", precision="bf16", threads=2)
+    assert asked == {"vfe": ("cpu", "vfe.onnx"), "3dnet": ("openvino", net)}
     assert p.vfe_parts == 2  # one VFE part a thread beside OpenVINO's 3dnet
     assert p.runtime == "OpenVINOExecutionProvider bf16"
-    np.testing.assert_array_equal(p.detect(cloud).detections.scores,
-                                  pipeline.detect(cloud).detections.scores)
+    # the two forms compute one function, up to float summation order
+    ours, ref = p.head(cloud), pipeline.head(cloud)
+    assert np.linalg.norm(ours - ref) / np.linalg.norm(ref) <= 1e-5
 
 
 def test_prepare_then_finish_is_run(pipeline, cloud):
