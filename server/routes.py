@@ -17,8 +17,8 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from yolo3d import pointcloud
 from yolo3d.server.answer import build_response, model_summary
 from yolo3d.server.pipeline import Pipeline
-from yolo3d.server.request import (DetectQuery, detect_options, input_transform, parse_calib,
-                                   read_points, read_upload)
+from yolo3d.server.request import (DetectQuery, cloud_format, detect_options, input_transform,
+                                   parse_calib, read_points, read_upload)
 from yolo3d.server.schemas import DetectResponse, ErrorResponse
 from yolo3d.server.service import ServiceDep, admit, ready_pipeline, require_key
 
@@ -51,8 +51,14 @@ async def detect(request: Request, query: Annotated[DetectQuery, Query()], servi
     try:
         t0 = time.perf_counter()
         upload = await read_upload(request, settings)
-        # A thread: an ascii PLY or PCD takes a while to parse, and the loop serves the probes.
-        cloud = await asyncio.to_thread(read_points, upload, query, transform, settings)
+        # A .bin is a view of the body and one copy (0.3 ms for a KITTI frame): read on the
+        # loop, which spares the hop to a thread and back (0.4 ms of the parse stage, measured
+        # on a KITTI frame: docs/performance.md). The other formats in a thread: an ascii PLY
+        # or PCD takes a while to parse, and the loop serves the probes meanwhile.
+        if cloud_format(query.format, upload) == pointcloud.BIN:
+            cloud = read_points(upload, query, transform, settings)
+        else:
+            cloud = await asyncio.to_thread(read_points, upload, query, transform, settings)
         calib = parse_calib(upload.calib) if upload.calib is not None else None
         parse_ms = (time.perf_counter() - t0) * 1e3
         result = await gate.run(pipeline.run, cloud.points, options, calib,
