@@ -9,8 +9,8 @@
 The shipped bundle's vfe.onnx, plus any --graph, on the three real KITTI
 frames of samples/ voxelized as the service does; every (graph, threads) pair runs once per
 frame per round, in an order that rotates from round to round, so they share the machine's
-state. Median ms per frame, after a warm-up round. The features are checked against the first
-graph's (max abs difference printed). A graph of a bundle before format 2 (its input `voxels`,
+state. Median ms per frame, after a warm-up round. The features are checked against vfe.onnx's on
+the CPU EP (max abs difference printed). A graph of a bundle before format 2 (its input `voxels`,
 the padded (V, T, 7) tensor) is fed that form; the time to pad is not counted.
 
 --bucketed 1,2,4,8,16 also times a dense rewrite with no scatter and no gather, built here from
@@ -144,7 +144,9 @@ def main() -> None:
           f"{', '.join(str(v.points_in_voxels) for v in voxels)} points)\n")
     keys = list(runs)
     form = {k: runs[k].get_inputs()[0].name for k in keys}  # "points", or "voxels" (padded)
-    ref = [runs[keys[0]].run(None, f)[0] for f in feeds[form[keys[0]]]]
+    # the reference: vfe.onnx on the CPU EP (OpenVINO's reader refuses it)
+    reference = session(graphs["vfe.onnx"], "cpu", 1)
+    ref = [reference.run(None, f)[0] for f in feeds["points"]]
     diff = {k: max(float(np.abs(runs[k].run(None, f)[0] - r).max())
                    for f, r in zip(feeds[form[k]], ref)) for k in keys}
     if args.bucketed:
@@ -182,7 +184,7 @@ def main() -> None:
                 bucketed_feeds(voxels[i], edges)
                 if r:
                     prep.append((time.perf_counter() - t0) * 1e3)
-    print("| graph | threads | median ms | max abs diff vs first |\n| --- | ---: | ---: | ---: |")
+    print("| graph | threads | median ms | max abs diff vs vfe.onnx |\n| --- | ---: | ---: | ---: |")
     for k in keys:
         print(f"| {k[0]} | {k[1]} | {np.median(times[k]):.2f} | {diff[k]:.1e} |")
     if prep:
