@@ -2,10 +2,10 @@
 # The shipped model (docs/MODEL_CARD.md): the synthetic-only model fine-tuned on all 92 real
 # KITTI frames of ../shared/kitti_real with 300 synthetic frames mixed into every batch (half
 # and half), ground-truth sampling, direction bins, heights from the road and a 3DNet without
-# the fast preset's last pool (output stride 4; recipe.json): the 'stride4' recipe of
-# benchmarks/real_kfold.py, 12 epochs of 38 steps. The exact commands of the committed run (made
-# in runs/final_stride4 of a clone, 2026-12-18, niced beside other runs); rerun it after a stop
-# and --resume continues where it stopped.
+# the fast preset's last pool (output stride 4; recipe.json): the 'stride4_2x' recipe of
+# benchmarks/real_kfold.py, 24 epochs of 38 steps (912). The exact commands of the committed run
+# (made in runs/final_2x of a clone, 2026-12-25, niced, one thread, beside the recipe's three
+# k-fold runs: 88 minutes); rerun it after a stop and --resume continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 R=runs/default_fast
@@ -17,5 +17,5 @@ OMP_NUM_THREADS=1 nice -n 19 yolo3d train --data ../shared/kitti_real --train-sp
   --data runs/synth300 --train-split train --mix 0.5 0.5 --steps-per-epoch 38 \
   --val-data ../shared/kitti_real --val-split trainval --max-val-frames 0 --val-every 1000 \
   --init checkpoints/synthetic_fast/last.pt --gt-database $R/gt_database.npz \
-  --config checkpoints/default_fast/recipe.json --epochs 12 --seed 0 --out $R --quiet $RESUME
+  --config checkpoints/default_fast/recipe.json --epochs 24 --seed 0 --out $R --quiet $RESUME
 yolo3d export --checkpoint $R/last.pt --out server/bundles/default --name default-fast
