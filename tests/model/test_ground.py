@@ -157,7 +157,9 @@ def test_the_served_pipeline_follows_a_raised_sensor(tmp_path, kitti_root, dz):
     assert levelling.config.level_ground and not plain.config.level_ground
     # Not bit for bit: the plane moves by a millimetre or two where dz changes which ground
     # candidates fit it, and then every levelled z changes its last bits, and with them which
-    # points a full voxel samples; the boxes move by a centimetre, a score by up to 0.06.
+    # points a full voxel samples; the boxes move by a centimetre, and one near the picture's
+    # threshold by up to 4.3 cm and 0.08 of score (the 912-step model's car at 0.31 in 000001,
+    # dz -0.1). Without levelling they move by 5-10 cm in z or are not found at all.
     assert follows(levelling, points, raised, dz)
     assert not follows(plain, points, raised, dz)
 
@@ -181,7 +183,7 @@ def follows(pipeline, points: np.ndarray, raised: np.ndarray, dz: float) -> bool
         near = same[np.argmin(np.hypot(*(b.boxes[same, :2] - box[:2]).T))]
         moved = b.boxes[near] - box
         shape = [5] if cls == pedestrian else [3, 4, 5, 6]  # (l, w,) h (, yaw)
-        if not (np.abs(moved[[0, 1, *shape]]).max() < 0.05 and abs(moved[2] - dz) < 0.03
+        if not (np.abs(moved[[0, 1, *shape]]).max() < 0.05 and abs(moved[2] - dz) < 0.05
                 and abs(b.scores[near] - score) < 0.1):
             return False
     return True
