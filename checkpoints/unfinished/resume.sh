@@ -6,27 +6,21 @@
 #   final_4x            the same recipe on all 92 frames: checkpoints/default_fast/train.sh with
 #                       --epochs 48, the model to ship if the k-fold says 4x beats 2x.
 # This copies them into runs/ and resumes all four side by side in the background, one thread
-# each, niced (about 2 hours 10 minutes on a 2-core Zen 5 EPYC for what is left); rerun it after
-# a stop only if runs/ is gone, otherwise rerun the two commands at the bottom (they resume from
-# runs/). The last fold to finish prints the k-fold row; then compare it with stride4_2x
+# each, niced (about 2 hours 10 minutes on a 2-core Zen 5 EPYC for what is left); rerun it
+# after a stop too: what is already in runs/ is kept, and every run resumes from there. The
+# last fold to finish prints the k-fold row; compare it with stride4_2x's
 # (benchmarks/results/real_kfold_summary.json) before exporting runs/final_4x/last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 U=checkpoints/unfinished
-[ -d runs/folds3 ] || cp -r benchmarks/results/real_folds3 runs/folds3
-[ -d runs/synth300 ] || yolo3d synth --out runs/synth300 --frames 300 --seed 100 --val-fraction 0.1
 mkdir -p runs/kfold/stride4_long runs/final_4x
+[ -d runs/folds3 ] || cp -r benchmarks/results/real_folds3 runs/folds3
+# Made here, before anything starts in the background, so that no two runs make it at once.
+[ -d runs/synth300 ] || yolo3d synth --out runs/synth300 --frames 300 --seed 100 --val-fraction 0.1
 for f in 0 1 2; do [ -f runs/kfold/stride4_long/fold$f/last.pt ] || cp -r $U/stride4_long/fold$f runs/kfold/stride4_long/; done
 [ -f runs/final_4x/last.pt ] || cp $U/final_4x/* runs/final_4x/
-[ -f runs/final_4x/gt_database.npz ] || yolo3d gt-database --data ../shared/kitti_real --split trainval --out runs/final_4x/gt_database.npz
 for f in 0 1 2; do
   OMP_NUM_THREADS=1 nohup nice -n 10 python benchmarks/real_kfold.py --recipes stride4_long --train-only fold$f \
     > runs/kfold/stride4_long_f$f.log 2>&1 &
 done
-R=runs/final_4x
-OMP_NUM_THREADS=1 nohup nice -n 10 yolo3d train --data ../shared/kitti_real --train-split trainval \
-  --data runs/synth300 --train-split train --mix 0.5 0.5 --steps-per-epoch 38 \
-  --val-data ../shared/kitti_real --val-split trainval --max-val-frames 0 --val-every 1000 \
-  --init checkpoints/synthetic_fast/last.pt --gt-database $R/gt_database.npz \
-  --config checkpoints/default_fast/recipe.json --epochs 48 --seed 0 --out $R --quiet --resume \
-  > $R/train.out 2>&1 &
+RUN=runs/final_4x EPOCHS=48 EXPORT=0 nohup checkpoints/default_fast/train.sh > runs/final_4x/train.out 2>&1 &
