@@ -5,7 +5,7 @@
 # the fast preset's last pool (output stride 4; recipe.json): the 'stride4_2x' recipe of
 # benchmarks/real_kfold.py, 24 epochs of 38 steps (912). The exact commands of the committed run
 # (made in runs/final_2x of a clone, 2026-12-25, niced, one thread, beside the recipe's three
-# k-fold runs: 88 minutes); rerun it after a stop and --resume continues where it stopped.
+# k-fold runs: 87 minutes); rerun it after a stop and --resume continues where it stopped.
 # RUN, EPOCHS and EXPORT=0 (no export) train the same recipe elsewhere, longer or shorter
 # (checkpoints/unfinished/resume.sh); unset, they are the committed run's.
 set -euo pipefail
